@@ -1,0 +1,91 @@
+"""The overhead feature stack of one block of a scene (pure arrays; no I/O).
+
+Raw features (on the scene grid, float32):
+- colour imagery: hue_sin, hue_cos, saturation, value;
+- B&W imagery: intensity;
+- texture of the intensity (B&W if given, else luma of the colour): gabor (max response
+  over the bank), mean_<w>m and std_<w>m over a w-metre window;
+- elevation: slope (degrees, of the ground: DTM, else DEM, else DSM), roughness (std of the
+  surface: DSM, else DEM, else DTM, over the window), hag (DSM − DTM, when both are given).
+The stack is the raw features rescaled to [-1, 1], the mixture memberships, and a constant 1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mollsvc.features.colour import grey_intensity, hsv_features
+from mollsvc.features.elevation import height_above_ground, roughness, slope_degrees
+from mollsvc.features.featureset import FeatureParams, FeatureSet
+from mollsvc.features.texture import gabor_max_response, window_mean_std
+
+
+@dataclass
+class BlockInputs:
+    """One block's input layers on the scene grid (all (rows, cols) unless stated).
+
+    rgb (3, rows, cols) float32 in [0, 1]; bw float32 in [0, 1]; dem/dsm/dtm float32 metres
+    with gaps already filled; valid bool — where every input has data.
+    """
+
+    valid: np.ndarray
+    rgb: np.ndarray | None = None
+    bw: np.ndarray | None = None
+    dem: np.ndarray | None = None
+    dsm: np.ndarray | None = None
+    dtm: np.ndarray | None = None
+
+
+def raw_feature_names(inputs: tuple[str, ...], params: FeatureParams) -> tuple[str, ...]:
+    """Names of the raw features computed from scene layers `inputs`."""
+    window = f"{params.window_m:g}m"
+    names: list[str] = []
+    if "image" in inputs:
+        names += ["hue_sin", "hue_cos", "saturation", "value"]
+    if "bw" in inputs:
+        names.append("intensity")
+    names += ["gabor", f"mean_{window}", f"std_{window}"]
+    elevation = [k for k in ("dem", "dsm", "dtm") if k in inputs]
+    if elevation:
+        names += ["slope", "roughness"]
+    if "dsm" in inputs and "dtm" in inputs:
+        names.append("hag")
+    return tuple(names)
+
+
+def raw_features(block: BlockInputs, params: FeatureParams, resolution_m: float) -> np.ndarray:
+    """Raw features (k_raw, rows, cols) float32, in the order of `raw_feature_names`."""
+    out: list[np.ndarray] = []
+    if block.rgb is not None:
+        out += list(hsv_features(block.rgb[:3]).values())
+    if block.bw is not None:
+        intensity = block.bw
+        out.append(intensity)
+    else:
+        intensity = grey_intensity(block.rgb[:3])
+    out.append(
+        gabor_max_response(
+            intensity, params.gabor_wavelength_px(resolution_m), params.gabor_orientations
+        )
+    )
+    window = params.window_px(resolution_m)
+    out += list(window_mean_std(intensity, window))
+    ground = next((e for e in (block.dtm, block.dem, block.dsm) if e is not None), None)
+    surface = next((e for e in (block.dsm, block.dem, block.dtm) if e is not None), None)
+    if ground is not None:
+        out.append(slope_degrees(ground, resolution_m))
+        out.append(roughness(surface, window))
+    if block.dsm is not None and block.dtm is not None:
+        out.append(height_above_ground(block.dsm, block.dtm))
+    return np.stack(out).astype(np.float32, copy=False)
+
+
+def feature_stack(raw: np.ndarray, featureset: FeatureSet) -> np.ndarray:
+    """Raw features (k_raw, rows, cols) → stack (k, rows, cols) float32 of `featureset.names`."""
+    scaled = featureset.rescale(raw)
+    k_raw, rows, cols = scaled.shape
+    memberships = featureset.mixture.memberships(scaled.reshape(k_raw, -1))
+    const = np.ones((1, rows, cols), np.float32)
+    return np.concatenate([scaled, memberships.reshape(-1, rows, cols), const])

@@ -1,0 +1,130 @@
+"""Texture features: a Gabor filter bank and windowed intensity statistics.
+
+Sizes are in pixels here; callers convert from metres with the scene resolution.
+Filtering an array shaped (rows, cols) is exact in its interior (farther than the filter
+radius from the edge); callers pad with a halo of real or reflected pixels.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+
+def gabor_radius(wavelength_px: float) -> int:
+    """Half-size in px of the Gabor kernels for a wavelength (3 σ of the envelope, σ = 0.56 λ)."""
+    return math.ceil(3 * 0.56 * wavelength_px)
+
+
+def gabor_kernels(wavelength_px: float, orientations: int = 10) -> np.ndarray:
+    """Complex Gabor kernels at `orientations` evenly spaced angles in [0, π).
+
+    Kernel θ: exp(-(x² + y²) / 2σ²) · exp(i 2π x_θ / λ), σ = 0.56 λ (one-octave bandwidth),
+    x_θ = x cos θ + y sin θ; the real part is made zero-mean (flat areas respond 0) and both
+    parts are normalised by the envelope's sum (responses are in intensity units).
+    Shape (orientations, 2r+1, 2r+1) complex128, r = `gabor_radius`.
+    """
+    sigma = 0.56 * wavelength_px
+    r = gabor_radius(wavelength_px)
+    y, x = np.mgrid[-r : r + 1, -r : r + 1].astype(np.float64)
+    envelope = np.exp(-(x**2 + y**2) / (2 * sigma**2))
+    kernels = []
+    for theta in np.arange(orientations) * math.pi / orientations:
+        phase = 2 * math.pi * (x * math.cos(theta) + y * math.sin(theta)) / wavelength_px
+        real = envelope * np.cos(phase)
+        real -= envelope * (real.sum() / envelope.sum())
+        kernels.append((real + 1j * envelope * np.sin(phase)) / envelope.sum())
+    return np.stack(kernels)
+
+
+def _gabor_factors(wavelength_px: float, orientations: int) -> list[tuple]:
+    """1-D factors of the bank, grouped so orientations θ and π − θ share their work.
+
+    With a circular envelope the complex kernel is separable: g_θ(x, y) = a_θ(x) b_θ(y),
+    a_θ(x) = e(x) exp(i k cos θ x), b_θ(y) = e(y) exp(i k sin θ y), e Gaussian. For π − θ,
+    a is conjugated and b unchanged. Returns [(a, b, dc_θ, dc_π−θ or None)], where dc is the
+    weight of the envelope subtracted from the real part to make it zero-mean.
+    """
+    sigma = 0.56 * wavelength_px
+    r = gabor_radius(wavelength_px)
+    x = np.arange(-r, r + 1, dtype=np.float64)
+    env = np.exp(-(x**2) / (2 * sigma**2))
+    k = 2 * math.pi / wavelength_px
+    angles = np.arange(orientations) * math.pi / orientations
+    groups, used = [], set()
+    for i, theta in enumerate(angles):
+        if i in used:
+            continue
+        mirror = next(
+            (j for j in range(i + 1, orientations) if math.isclose(angles[j], math.pi - theta)),
+            None,
+        )
+        used |= {i} | ({mirror} if mirror is not None else set())
+        a = env * np.exp(1j * k * math.cos(theta) * x)
+        b = env * np.exp(1j * k * math.sin(theta) * x)
+        dc = np.real(np.outer(b, a)).sum() / env.sum() ** 2
+        dc_mirror = np.real(np.outer(b, np.conj(a))).sum() / env.sum() ** 2
+        groups.append((a, b, dc, dc_mirror if mirror is not None else None))
+    return groups
+
+
+def _filter(image: np.ndarray, kx: np.ndarray, ky: np.ndarray) -> np.ndarray:
+    # OpenCV correlates; flipping the kernels makes it a convolution
+    return cv2.sepFilter2D(
+        image,
+        cv2.CV_32F,
+        np.ascontiguousarray(kx[::-1], np.float32),
+        np.ascontiguousarray(ky[::-1], np.float32),
+        borderType=cv2.BORDER_REFLECT_101,
+    )
+
+
+def gabor_max_response(
+    intensity: np.ndarray, wavelength_px: float, orientations: int = 10
+) -> np.ndarray:
+    """Max over orientations of |intensity ∗ kernel_θ| for the kernels of `gabor_kernels`.
+
+    `intensity` (rows, cols) float32 → (rows, cols) float32; exact away from the edges by
+    `gabor_radius` (edges reflect). Separable 1-D passes: 6 per pair of orientations.
+    """
+    image = np.ascontiguousarray(intensity, np.float32)
+    one = np.ones(1)
+    groups = _gabor_factors(wavelength_px, orientations)
+    env = np.abs(groups[0][0])
+    norm = np.float32(1.0 / env.sum() ** 2)
+    blur = _filter(image, env, env)
+    best = np.zeros_like(image)
+    for a, b, dc, dc_mirror in groups:
+        row_re, row_im = _filter(image, a.real, one), _filter(image, a.imag, one)
+        rr, ri = _filter(row_re, one, b.real), _filter(row_re, one, b.imag)
+        ir, ii = _filter(row_im, one, b.real), _filter(row_im, one, b.imag)
+        pairs = [(rr - ii, ri + ir, dc)]
+        if dc_mirror is not None:
+            pairs.append((rr + ii, ri - ir, dc_mirror))
+        for real, imag, weight in pairs:
+            real -= np.float32(weight) * blur
+            np.maximum(best, cv2.magnitude(real, imag), out=best)
+    best *= norm
+    return best
+
+
+def window_mean_std(intensity: np.ndarray, size_px: int) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and standard deviation of intensity over a `size_px` × `size_px` box (odd size).
+
+    (rows, cols) → two (rows, cols) float32; edges reflect (exact away from them by size//2).
+    """
+    values = intensity.astype(np.float64)
+    kernel = (size_px, size_px)
+    border = cv2.BORDER_REFLECT_101
+    mean = cv2.blur(values, kernel, borderType=border)
+    mean_sq = cv2.blur(values * values, kernel, borderType=border)
+    std = np.sqrt(np.maximum(mean_sq - mean * mean, 0.0))
+    return mean.astype(np.float32), std.astype(np.float32)
+
+
+def odd_window(size_m: float, resolution_m: float) -> int:
+    """The odd pixel count closest to `size_m` metres (at least 3)."""
+    n = max(3, round(size_m / resolution_m))
+    return n if n % 2 else n + 1

@@ -1,0 +1,214 @@
+"""Computing a scene's feature stack block by block with halos, and storing it as a COG.
+
+Memory depends on the block size and the cache budget, not on the scene size: each block
+is read with a halo of context (real pixels inside the scene, reflected ones outside), its
+features computed exactly, the halo cropped, and the core written. Two threads compute
+blocks (FFT, OpenCV and BLAS release the GIL) while the caller's thread writes.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+from rasterio.windows import Window
+from threadpoolctl import threadpool_limits
+
+from mollsvc.features import (
+    BlockInputs,
+    FeatureParams,
+    FeatureSet,
+    MixtureModel,
+    feature_stack,
+    ranges_from_samples,
+    raw_feature_names,
+    raw_features,
+)
+from mollsvc.features.colour import to_unit_float
+from mollsvc.features.elevation import fill_missing
+from mollsvc.features.featureset import rescale
+from tiles.cog import COG_BLOCK, CogWriter
+from tiles.errors import InvalidInput
+from tiles.store import Layer, Scene
+
+Progress = Callable[[float, str], None]
+
+# Features are in [-1, 1]: int8 steps of 1/127 (≈0.008) are far below their noise.
+FEATURE_SCALE = 1.0 / 127.0
+FEATURE_NODATA = -128
+INPUT_LAYERS = ("image", "bw", "dem", "dsm", "dtm")
+FIT_WINDOW = 256
+FIT_WINDOWS = 48
+
+
+def _no_progress(fraction: float, message: str) -> None:
+    pass
+
+
+def feature_layer_name(featureset_id: str) -> str:
+    return f"features-{featureset_id}"
+
+
+def scene_inputs(scene: Scene) -> tuple[str, ...]:
+    """The input layers of a scene that features are computed from."""
+    return tuple(k for k in INPUT_LAYERS if k in scene.layers)
+
+
+def read_reflected(scene: Scene, layer: str, window: Window) -> np.ma.MaskedArray:
+    """A window of a layer; the part outside the scene is the scene's mirror image.
+
+    Reflection (numpy 'reflect', edge pixel not repeated) keeps filters near the scene edge
+    the same whether the scene is processed whole or in blocks.
+    """
+    grid = scene.grid
+    col0, row0 = int(window.col_off), int(window.row_off)
+    col1, row1 = col0 + int(window.width), row0 + int(window.height)
+    c0, r0 = max(col0, 0), max(row0, 0)
+    c1, r1 = min(col1, grid.width), min(row1, grid.height)
+    inner = scene.read(layer, Window(c0, r0, c1 - c0, r1 - r0))
+    pad = ((0, 0), (r0 - row0, row1 - r1), (c0 - col0, col1 - c1))
+    if not any(p for axis in pad for p in axis):
+        return inner
+    data = np.pad(np.ma.getdata(inner), pad, mode="reflect")
+    mask = np.pad(np.ma.getmaskarray(inner), pad, mode="reflect")
+    return np.ma.MaskedArray(data, mask=mask)
+
+
+def read_block_inputs(scene: Scene, window: Window, inputs: tuple[str, ...]) -> BlockInputs:
+    """The inputs of one (haloed) window, converted to the units features expect."""
+    layers: dict[str, np.ndarray] = {}
+    valid = np.ones((int(window.height), int(window.width)), bool)
+    for name in inputs:
+        block = read_reflected(scene, name, window)
+        valid &= ~np.ma.getmaskarray(block).any(axis=0)
+        data = np.ma.getdata(block)
+        if name == "image":
+            layers["rgb"] = to_unit_float(data[:3])
+        elif name == "bw":
+            layers["bw"] = to_unit_float(data[0])
+        else:
+            filled, finite = fill_missing(np.where(np.ma.getmaskarray(block[0]), np.nan, data[0]))
+            layers[name] = filled
+            valid &= finite
+    return BlockInputs(valid=valid, **layers)
+
+
+def _fit_windows(scene: Scene, seed: int) -> list[Window]:
+    grid = scene.grid
+    size_r, size_c = min(FIT_WINDOW, grid.height), min(FIT_WINDOW, grid.width)
+    rng = np.random.default_rng(seed)
+    n = min(FIT_WINDOWS, max(1, (grid.height * grid.width) // (size_r * size_c)))
+    rows = rng.integers(0, grid.height - size_r + 1, n)
+    cols = rng.integers(0, grid.width - size_c + 1, n)
+    return [Window(int(c), int(r), size_c, size_r) for r, c in zip(rows, cols, strict=True)]
+
+
+def fit_feature_set(
+    scene: Scene, params: FeatureParams | None = None, progress: Progress = _no_progress
+) -> FeatureSet:
+    """Fit rescale ranges and the mixture on a reproducible subsample of the scene.
+
+    The subsample: `FIT_WINDOWS` windows of `FIT_WINDOW` px at seeded positions, then
+    `params.mixture_samples` valid pixels drawn (seeded) from them.
+    """
+    params = params or FeatureParams()
+    inputs = scene_inputs(scene)
+    if not any(k in inputs for k in ("image", "bw")):
+        raise InvalidInput(f"scene {scene.name!r} has no imagery to compute features from")
+    resolution = scene.grid.resolution
+    halo = params.halo_px(resolution)
+    rng = np.random.default_rng(params.seed)
+    windows = _fit_windows(scene, params.seed)
+    per_window = -(-params.mixture_samples // len(windows))
+    chunks = []
+    for i, w in enumerate(windows):
+        haloed = Window(w.col_off - halo, w.row_off - halo, w.width + 2 * halo, w.height + 2 * halo)
+        block = read_block_inputs(scene, haloed, inputs)
+        raw = raw_features(block, params, resolution)[:, halo:-halo, halo:-halo]
+        valid = block.valid[halo:-halo, halo:-halo]
+        pixels = raw[:, valid].T
+        if len(pixels):
+            take = rng.choice(len(pixels), min(per_window, len(pixels)), replace=False)
+            chunks.append(pixels[np.sort(take)])
+        progress((i + 1) / len(windows), "sampling features")
+    if not chunks:
+        raise InvalidInput(f"scene {scene.name!r} has no valid pixels to fit features on")
+    samples = np.concatenate(chunks).astype(np.float64)
+    names = raw_feature_names(inputs, params)
+    low, high = ranges_from_samples(samples, params.range_percentiles)
+    scaled = rescale(samples.T.astype(np.float32), low, high).T
+    mixture = MixtureModel.fit(scaled, params.mixture_components, params.seed)
+    return FeatureSet(params, inputs, names, low, high, mixture)
+
+
+def _block_stack(
+    scene: Scene, featureset: FeatureSet, core: Window, haloed: Window, halo: int
+) -> np.ndarray:
+    block = read_block_inputs(scene, haloed, featureset.inputs)
+    raw = raw_features(block, featureset.params, scene.grid.resolution)
+    rows = slice(halo, halo + int(core.height))
+    cols = slice(halo, halo + int(core.width))
+    stack = feature_stack(np.ascontiguousarray(raw[:, rows, cols]), featureset)
+    stored = np.rint(stack * np.float32(1.0 / FEATURE_SCALE)).astype(np.int8)
+    stored[:, ~block.valid[rows, cols]] = FEATURE_NODATA
+    return stored
+
+
+def _bounded_map(pool: ThreadPoolExecutor, fn: Callable, items: list, in_flight: int) -> Iterator:
+    """`pool.map` that keeps at most `in_flight` results pending (bounds memory)."""
+    pending: deque = deque()
+    for item in items:
+        pending.append(pool.submit(fn, *item))
+        if len(pending) >= in_flight:
+            yield pending.popleft().result()
+    while pending:
+        yield pending.popleft().result()
+
+
+def compute_features(
+    scene: Scene,
+    featureset: FeatureSet,
+    *,
+    workers: int = 2,
+    progress: Progress = _no_progress,
+) -> Layer:
+    """Compute and store `featureset`'s stack for `scene` (int8, value = stored / 127).
+
+    Returns the layer, recorded in the scene manifest as `features-<featureset id>`.
+    """
+    missing = [k for k in featureset.inputs if k not in scene.layers]
+    if missing or set(scene_inputs(scene)) - set(featureset.inputs):
+        raise InvalidInput(
+            f"feature set {featureset.id} needs layers {', '.join(featureset.inputs)}; "
+            f"scene {scene.name!r} has {', '.join(scene_inputs(scene))}"
+        )
+    grid = scene.grid
+    halo = featureset.params.halo_px(grid.resolution)
+    blocks = list(grid.blocks(COG_BLOCK, halo))
+    name = feature_layer_name(featureset.id)
+    path = scene.folder / f"{name}.tif"
+    names = featureset.names
+    with (
+        threadpool_limits(1),
+        ThreadPoolExecutor(workers, thread_name_prefix="features") as pool,
+        CogWriter(
+            path,
+            grid,
+            len(names),
+            np.int8,
+            nodata=FEATURE_NODATA,
+            descriptions=names,
+            scales=[FEATURE_SCALE] * len(names),
+            offsets=[0.0] * len(names),
+        ) as writer,
+    ):
+        jobs = [(scene, featureset, core, haloed, halo) for core, haloed in blocks]
+        for i, stored in enumerate(_bounded_map(pool, _block_stack, jobs, 2 * workers)):
+            writer.write(blocks[i][0], stored)
+            progress((i + 1) / len(blocks), "computing features")
+        progress(1.0, "writing feature COG")
+    layer = Layer(name, path.name, "features", names, featureset.id)
+    scene.add_layer(layer)
+    return layer

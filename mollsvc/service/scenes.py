@@ -1,0 +1,143 @@
+"""Scene service: ingest with features, the feature-set registry, and scene summaries.
+
+Feature sets live in DATA_DIR/featuresets/<id>.json so that a set fitted on one scene can be
+applied to another (`ingest(..., featureset=…)`), giving features in the same space.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from rasterio.crs import CRS
+from rasterio.enums import Resampling
+
+from mollsvc.features import FeatureParams, FeatureSet
+from mollsvc.service.features import compute_features, feature_layer_name, fit_feature_set
+from tiles.errors import InvalidInput
+from tiles.ingest import AssignedGeoref, InputRaster, ingest_scene
+from tiles.store import Scene, SceneStore, write_json_atomic
+
+Progress = Callable[[float, str], None]
+
+
+def _no_progress(fraction: float, message: str) -> None:
+    pass
+
+
+class FeatureSetRegistry:
+    """Saved feature sets of a data directory, by id."""
+
+    def __init__(self, data_dir: str | Path) -> None:
+        self.root = Path(data_dir) / "featuresets"
+
+    def save(self, featureset: FeatureSet) -> str:
+        self.root.mkdir(parents=True, exist_ok=True)
+        path = self.root / f"{featureset.id}.json"
+        if not path.exists():
+            write_json_atomic(path, featureset.to_dict())
+        return featureset.id
+
+    def ids(self) -> list[str]:
+        return sorted(p.stem for p in self.root.glob("fs-*.json")) if self.root.is_dir() else []
+
+    def load(self, ref: str) -> FeatureSet:
+        """A feature set by id (`fs-…`) or from a JSON file path (CLI use only)."""
+        path = self.root / f"{ref}.json"
+        if not path.is_file():
+            path = Path(ref)
+        if not path.is_file():
+            known = ", ".join(self.ids()) or "none"
+            raise InvalidInput(f"no feature set {ref!r} (saved: {known})")
+        try:
+            return FeatureSet.from_dict(json.loads(path.read_text()))
+        except (ValueError, KeyError, TypeError) as exc:
+            raise InvalidInput(f"{path} is not a feature set: {exc}") from None
+
+
+def ingest(
+    store: SceneStore,
+    name: str,
+    inputs: Sequence[InputRaster],
+    *,
+    resolution: float | None = None,
+    crs: CRS | str | None = None,
+    assigned: AssignedGeoref | None = None,
+    resampling: Resampling = Resampling.bilinear,
+    features: bool = True,
+    params: FeatureParams | None = None,
+    featureset: FeatureSet | None = None,
+    progress: Progress = _no_progress,
+) -> Scene:
+    """Ingest a scene and (by default) compute its feature stack before it becomes visible.
+
+    With `featureset` the saved set is applied (same feature space as the scene it was fitted
+    on); otherwise a new one is fitted on this scene with `params` and saved.
+    """
+    registry = FeatureSetRegistry(store.data_dir)
+
+    def finalize(scene: Scene, report: Progress) -> None:
+        fitted = featureset or fit_feature_set(scene, params, lambda f, m: report(0.1 * f, m))
+        compute_features(scene, fitted, progress=lambda f, m: report(0.1 + 0.9 * f, m))
+        scene.manifest["default_feature_set"] = fitted.id
+        write_json_atomic(scene.folder / "scene.json", scene.manifest)
+        registry.save(fitted)
+
+    return ingest_scene(
+        store,
+        name,
+        inputs,
+        resolution=resolution,
+        crs=crs,
+        assigned=assigned,
+        resampling=resampling,
+        finalize=finalize if features else None,
+        progress=progress,
+    )
+
+
+def scene_summary(store: SceneStore, name: str) -> dict:
+    """What a user wants to know about a scene: grid, bounds, layers, features, cache stats."""
+    scene = store.open(name)
+    grid = scene.grid
+    registry = FeatureSetRegistry(store.data_dir)
+    layers = {
+        n: {"kind": ly.kind, "bands": list(ly.bands), "file": ly.file}
+        for n, ly in scene.layers.items()
+    }
+    features = {}
+    for layer in scene.layers.values():
+        if layer.kind == "features" and layer.source:
+            fs = registry.load(layer.source)
+            features[layer.source] = {
+                "layer": feature_layer_name(layer.source),
+                "names": list(fs.names),
+                "ranges": {
+                    n: [float(lo), float(hi)]
+                    for n, lo, hi in zip(fs.raw_names, fs.low, fs.high, strict=True)
+                },
+                "params": fs.to_dict()["params"],
+            }
+    cache = store.cache.stats()
+    return {
+        "name": scene.name,
+        "georeference": scene.manifest["georeference"],
+        "crs": grid.crs.to_string(),
+        "resolution_m": grid.resolution,
+        "width": grid.width,
+        "height": grid.height,
+        "bounds": list(grid.bounds),
+        "area_km2": grid.width * grid.height * grid.resolution**2 / 1e6,
+        "layers": layers,
+        "default_feature_set": scene.manifest.get("default_feature_set"),
+        "feature_sets": features,
+        "cache": {
+            "hits": cache.hits,
+            "misses": cache.misses,
+            "evictions": cache.evictions,
+            "hit_rate": cache.hit_rate,
+            "bytes": cache.bytes,
+            "max_bytes": cache.max_bytes,
+        },
+    }

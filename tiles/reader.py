@@ -1,0 +1,109 @@
+"""Window reads of a tiled GeoTIFF served block by block from the paging cache.
+
+A read may have any size and position: blocks it crosses are decoded once and cached;
+pixels outside the raster come back masked, filled with the raster's nodata (or 0).
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+from pathlib import Path
+
+import numpy as np
+import rasterio
+from rasterio.windows import Window
+
+from tiles.cache import BlockCache
+
+
+class RasterReader:
+    """Reads windows of one raster through a shared `BlockCache`; safe to use from many threads.
+
+    Returned arrays are masked, shaped (bands, rows, cols), in the file's dtype; the mask is
+    True where there is no data (outside the raster, nodata, or masked in the file).
+    """
+
+    def __init__(self, path: str | Path, cache: BlockCache) -> None:
+        self.path = str(path)
+        self.cache = cache
+        self._handles: queue.SimpleQueue[rasterio.DatasetReader] = queue.SimpleQueue()
+        with rasterio.open(self.path) as ds:
+            self.count = ds.count
+            self.width, self.height = ds.width, ds.height
+            self.dtype = np.dtype(ds.dtypes[0])
+            self.nodata = ds.nodata
+            self.descriptions = tuple(ds.descriptions)
+            self.scales, self.offsets = tuple(ds.scales), tuple(ds.offsets)
+            self.block_rows, self.block_cols = ds.block_shapes[0]
+            self.transform, self.crs = ds.transform, ds.crs
+
+    def _acquire(self) -> rasterio.DatasetReader:
+        try:
+            return self._handles.get_nowait()
+        except queue.Empty:
+            return rasterio.open(self.path)
+
+    def _load_block(self, block_row: int, block_col: int) -> np.ma.MaskedArray:
+        window = Window(
+            block_col * self.block_cols,
+            block_row * self.block_rows,
+            min(self.block_cols, self.width - block_col * self.block_cols),
+            min(self.block_rows, self.height - block_row * self.block_rows),
+        )
+        ds = self._acquire()
+        try:
+            return ds.read(window=window, masked=True)
+        finally:
+            self._handles.put(ds)
+
+    def block(self, block_row: int, block_col: int) -> np.ma.MaskedArray:
+        """One decoded block (bands, rows, cols), from the cache; read-only."""
+        return self.cache.get(
+            (self.path, block_row, block_col), lambda: self._load_block(block_row, block_col)
+        )
+
+    def read(self, window: Window, bands: list[int] | None = None) -> np.ma.MaskedArray:
+        """Pixels of `window` (integer offsets and sizes, may extend outside the raster).
+
+        `bands` are 0-based band indices (default all). Shape (len(bands), height, width).
+        """
+        col0, row0 = int(window.col_off), int(window.row_off)
+        width, height = int(window.width), int(window.height)
+        band_idx = list(range(self.count)) if bands is None else list(bands)
+        fill = self.nodata if self.nodata is not None and not math.isnan(self.nodata) else 0
+        if np.issubdtype(self.dtype, np.floating):
+            fill = np.nan if self.nodata is None else self.nodata
+        data = np.full((len(band_idx), height, width), fill, dtype=self.dtype)
+        mask = np.ones((len(band_idx), height, width), dtype=bool)
+        r0, r1 = max(row0, 0), min(row0 + height, self.height)
+        c0, c1 = max(col0, 0), min(col0 + width, self.width)
+        if r0 < r1 and c0 < c1:
+            for br in range(r0 // self.block_rows, (r1 - 1) // self.block_rows + 1):
+                for bc in range(c0 // self.block_cols, (c1 - 1) // self.block_cols + 1):
+                    blk = self.block(br, bc)
+                    by0, bx0 = br * self.block_rows, bc * self.block_cols
+                    y0, y1 = max(r0, by0), min(r1, by0 + blk.shape[1])
+                    x0, x1 = max(c0, bx0), min(c1, bx0 + blk.shape[2])
+                    src = (band_idx, slice(y0 - by0, y1 - by0), slice(x0 - bx0, x1 - bx0))
+                    dst = (slice(None), slice(y0 - row0, y1 - row0), slice(x0 - col0, x1 - col0))
+                    data[dst] = np.ma.getdata(blk)[src]
+                    mask[dst] = np.ma.getmaskarray(blk)[src]
+        return np.ma.MaskedArray(data, mask=mask)
+
+    def close(self) -> None:
+        """Close the pooled file handles (the reader can still be used; it reopens)."""
+        while True:
+            try:
+                self._handles.get_nowait().close()
+            except queue.Empty:
+                return
+
+    def read_values(self, window: Window, bands: list[int] | None = None) -> np.ma.MaskedArray:
+        """Like `read`, as float32 physical values: stored · scale + offset (per band)."""
+        stored = self.read(window, bands)
+        band_idx = list(range(self.count)) if bands is None else list(bands)
+        scale = np.array([self.scales[b] for b in band_idx], np.float32)[:, None, None]
+        offset = np.array([self.offsets[b] for b in band_idx], np.float32)[:, None, None]
+        values = np.ma.getdata(stored).astype(np.float32) * scale + offset
+        return np.ma.MaskedArray(values, mask=np.ma.getmaskarray(stored))
