@@ -1,1 +1,1 @@
-"""HTTP (FastAPI) and zenoh adapters: parse and validate requests, call the service layer, encode responses."""
+"""HTTP (FastAPI) and zenoh adapters: validate requests, call the service layer, encode replies."""

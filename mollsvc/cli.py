@@ -15,7 +15,6 @@ from pathlib import Path
 
 from rasterio.crs import CRS
 from rasterio.enums import Resampling
-from rasterio.errors import CRSError
 from tqdm import tqdm
 
 from mollsvc.features import FeatureParams
@@ -51,7 +50,7 @@ def _parse_crs(text: str | None) -> CRS | None:
         return None
     try:
         return CRS.from_user_input(text)
-    except CRSError:
+    except ValueError:  # CRSError, and plain ValueError for e.g. 'EPSG:bogus'
         raise UsageError(
             f"unknown CRS {text!r}: give e.g. EPSG:32610 or a WKT/PROJ string"
         ) from None
@@ -176,11 +175,13 @@ def _cmd_sample(args: argparse.Namespace) -> int:
             )
         finally:
             close()
-    previews = write_previews(
-        store.open(sample.name), Path(args.data_dir) / "previews" / sample.name
-    )
-    _print_summary(scene_summary(store, sample.name), args.json)
-    print(f"previews    {len(previews)} PNGs in {previews[0].parent}")
+    folder = Path(args.data_dir) / "previews" / sample.name
+    previews = write_previews(store.open(sample.name), folder)
+    summary = scene_summary(store, sample.name)
+    summary["previews"] = {"folder": str(folder), "files": [p.name for p in previews]}
+    _print_summary(summary, args.json)
+    if not args.json:
+        print(f"previews    {len(previews)} PNGs in {folder}")
     return 0
 
 

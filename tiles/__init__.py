@@ -3,3 +3,15 @@
 Knows nothing of learning. Coordinates are in the scene CRS (projected, metres); raster
 indices are (row, col) from the upper-left corner.
 """
+
+import ctypes
+
+import rasterio._base
+
+# GDAL's own block cache defaults to 5% of RAM and would make memory grow with the scene;
+# the paging cache (tiles.cache) is the one meant to hold decoded blocks. GDAL reads the
+# GDAL_CACHEMAX setting only once, when it starts, so the limit is set through its C API.
+GDAL_CACHE_BYTES = 64 * 1024 * 1024
+_set_cache_max = ctypes.CDLL(rasterio._base.__file__).GDALSetCacheMax64
+_set_cache_max.argtypes = [ctypes.c_int64]
+_set_cache_max(GDAL_CACHE_BYTES)

@@ -44,9 +44,10 @@ def array_nbytes(value: np.ndarray) -> int:
 
 def _freeze(value: np.ndarray) -> None:
     """Make a shared value read-only (a masked array's data and mask both)."""
-    np.ma.getdata(value).flags.writeable = False
-    if isinstance(value, np.ma.MaskedArray) and value.mask is not np.ma.nomask:
-        value.mask.flags.writeable = False
+    value.flags.writeable = False
+    mask = np.ma.getmask(value)
+    if mask is not np.ma.nomask:
+        mask.flags.writeable = False
 
 
 class BlockCache:

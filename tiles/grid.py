@@ -20,6 +20,9 @@ from rasterio.windows import Window
 
 from tiles.errors import InvalidInput
 
+# pixels: snapping tolerance, above the float64 rounding of coordinates of ~1e7 m
+SNAP_EPS = 1e-6
+
 
 @dataclass(frozen=True)
 class GridSpec:
@@ -43,10 +46,12 @@ class GridSpec:
         """The grid of square `resolution`-metre pixels covering the bounds, snapped outward."""
         if not resolution > 0:
             raise InvalidInput(f"resolution must be > 0 m, got {resolution}")
-        x0 = math.floor(left / resolution) * resolution
-        y0 = math.ceil(top / resolution) * resolution
-        width = math.ceil((right - x0) / resolution - 1e-9)
-        height = math.ceil((y0 - bottom) / resolution - 1e-9)
+        # snap in lattice indices with a tolerance above float64 rounding of large coordinates
+        i0 = math.floor(left / resolution + SNAP_EPS)
+        i1 = math.ceil(right / resolution - SNAP_EPS)
+        j0 = math.floor(bottom / resolution + SNAP_EPS)
+        j1 = math.ceil(top / resolution - SNAP_EPS)
+        x0, y0, width, height = i0 * resolution, j1 * resolution, i1 - i0, j1 - j0
         return cls(crs, Affine(resolution, 0.0, x0, 0.0, -resolution, y0), width, height)
 
     @property
@@ -89,15 +94,15 @@ class GridSpec:
 
     def window_for_bounds(self, left: float, bottom: float, right: float, top: float) -> Window:
         """The pixel window (may extend outside the grid) covering world bounds, snapped outward."""
-        col0 = math.floor((left - self.transform.c) / self.transform.a + 1e-9)
-        col1 = math.ceil((right - self.transform.c) / self.transform.a - 1e-9)
-        row0 = math.floor((top - self.transform.f) / self.transform.e + 1e-9)
-        row1 = math.ceil((bottom - self.transform.f) / self.transform.e - 1e-9)
+        col0 = math.floor((left - self.transform.c) / self.transform.a + SNAP_EPS)
+        col1 = math.ceil((right - self.transform.c) / self.transform.a - SNAP_EPS)
+        row0 = math.floor((top - self.transform.f) / self.transform.e + SNAP_EPS)
+        row1 = math.ceil((bottom - self.transform.f) / self.transform.e - SNAP_EPS)
         return Window(col0, row0, max(col1 - col0, 0), max(row1 - row0, 0))
 
     def window_transform(self, window: Window) -> Affine:
         """The pixel → world transform of a window of this grid."""
-        return self.transform * Affine.translation(window.col_off, window.row_off)
+        return self.transform @ Affine.translation(window.col_off, window.row_off)
 
     def window_grid(self, window: Window) -> GridSpec:
         """A window of this grid as a grid of its own."""

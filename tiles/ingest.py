@@ -145,7 +145,7 @@ def native_pixel_size(src: _Source, crs: CRS) -> float:
     """The source's pixel size in metres of `crs`, measured at its centre (4 significant digits)."""
     col, row = src.width / 2, src.height / 2
     xs, ys = zip(
-        *(src.transform * p for p in ((col, row), (col + 1, row), (col, row + 1))), strict=True
+        *(src.transform @ p for p in ((col, row), (col + 1, row), (col, row + 1))), strict=True
     )
     tx, ty = rasterio.warp.transform(src.crs, crs, list(xs), list(ys))
     step_x = np.hypot(tx[1] - tx[0], ty[1] - ty[0])
@@ -232,7 +232,7 @@ def _warp_layer(
                 nodata=nodata,
                 descriptions=bands,
                 with_mask=is_image and nodata is None,
-                overview_resampling="AVERAGE" if is_image else "BILINEAR",
+                average_overviews=is_image,
             ) as writer,
         ):
             blocks = list(grid.blocks(COG_BLOCK))

@@ -76,6 +76,7 @@ def write_json_atomic(path: Path, payload: dict) -> None:
         json.dump(payload, fh, indent=2)
         fh.flush()
         os.fsync(fh.fileno())
+    os.chmod(tmp, 0o644)
     os.replace(tmp, path)
 
 
@@ -191,6 +192,7 @@ class SceneStore:
                 raise InvalidInput(f"scene {name!r} was not completed (no manifest)")
             if self.exists(name):
                 raise SceneExists(f"scene {name!r} was created meanwhile")
+            folder.chmod(0o755)
             os.rename(folder, self.root / name)
         finally:
             if folder.exists():

@@ -1,1 +1,1 @@
-"""Long jobs on a durable queue: scene ingest, alignment search, route batches, exports, feature selection."""
+"""Long jobs on a durable queue: ingest, alignment, route batches, exports, feature selection."""
