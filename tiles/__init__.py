@@ -10,8 +10,11 @@ import rasterio._base
 
 # GDAL's own block cache defaults to 5% of RAM and would make memory grow with the scene;
 # the paging cache (tiles.cache) is the one meant to hold decoded blocks. GDAL reads the
-# GDAL_CACHEMAX setting only once, when it starts, so the limit is set through its C API.
+# GDAL_CACHEMAX setting once, on first use, so the limit is set through its C API — after
+# that first use, which would otherwise overwrite it.
 GDAL_CACHE_BYTES = 64 * 1024 * 1024
-_set_cache_max = ctypes.CDLL(rasterio._base.__file__).GDALSetCacheMax64
-_set_cache_max.argtypes = [ctypes.c_int64]
-_set_cache_max(GDAL_CACHE_BYTES)
+_gdal = ctypes.CDLL(rasterio._base.__file__)
+_gdal.GDALGetCacheMax64.restype = ctypes.c_int64
+_gdal.GDALSetCacheMax64.argtypes = [ctypes.c_int64]
+_gdal.GDALGetCacheMax64()
+_gdal.GDALSetCacheMax64(GDAL_CACHE_BYTES)

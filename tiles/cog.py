@@ -47,10 +47,14 @@ def overview_factors(width: int, height: int, block: int = COG_BLOCK) -> list[in
     return factors
 
 
-def cog_options(dtype: np.dtype) -> dict[str, str]:
-    """GDAL COG creation options: ZSTD with a predictor suited to the dtype, given overviews."""
+def cog_options(dtype: np.dtype, count: int) -> dict[str, str]:
+    """GDAL COG creation options: ZSTD with a predictor suited to the dtype, given overviews.
+
+    Stacks of many bands (features) are band-interleaved, so reading one band reads only it.
+    """
     predictor = "3" if np.issubdtype(dtype, np.floating) else "2"
     return {
+        "INTERLEAVE": "BAND" if count > 4 else "PIXEL",
         "BLOCKSIZE": str(COG_BLOCK),
         "COMPRESS": "ZSTD",
         "LEVEL": "1",
@@ -125,6 +129,7 @@ class CogWriter:
             tiled=True,
             blockxsize=COG_BLOCK,
             blockysize=COG_BLOCK,
+            interleave="band",
             BIGTIFF="IF_SAFER",
         )
 
@@ -190,7 +195,7 @@ class CogWriter:
         staged = Path(f"{self._stem}.cog.tif")
         try:
             vrt.write_text(self._vrt())
-            rasterio.shutil.copy(vrt, staged, driver="COG", **cog_options(self.dtype))
+            rasterio.shutil.copy(vrt, staged, driver="COG", **cog_options(self.dtype, self.count))
             os.replace(staged, self.path)
         finally:
             for p in [*self._files, vrt, staged]:

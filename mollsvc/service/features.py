@@ -39,8 +39,8 @@ Progress = Callable[[float, str], None]
 FEATURE_SCALE = 1.0 / 127.0
 FEATURE_NODATA = -128
 INPUT_LAYERS = ("image", "bw", "dem", "dsm", "dtm")
-FIT_WINDOW = 256
-FIT_WINDOWS = 48
+FIT_WINDOW = 96
+FIT_WINDOWS = 64
 
 
 def _no_progress(fraction: float, message: str) -> None:
@@ -106,7 +106,11 @@ def _fit_windows(scene: Scene, seed: int) -> list[Window]:
 
 
 def fit_feature_set(
-    scene: Scene, params: FeatureParams | None = None, progress: Progress = _no_progress
+    scene: Scene,
+    params: FeatureParams | None = None,
+    *,
+    workers: int = 2,
+    progress: Progress = _no_progress,
 ) -> FeatureSet:
     """Fit rescale ranges and the mixture on a reproducible subsample of the scene.
 
@@ -119,20 +123,24 @@ def fit_feature_set(
         raise InvalidInput(f"scene {scene.name!r} has no imagery to compute features from")
     resolution = scene.grid.resolution
     halo = params.halo_px(resolution)
-    rng = np.random.default_rng(params.seed)
     windows = _fit_windows(scene, params.seed)
     per_window = -(-params.mixture_samples // len(windows))
-    chunks = []
-    for i, w in enumerate(windows):
+
+    def sample(i: int, w: Window) -> np.ndarray:
         haloed = Window(w.col_off - halo, w.row_off - halo, w.width + 2 * halo, w.height + 2 * halo)
         block = read_block_inputs(scene, haloed, inputs)
         raw = raw_features(block, params, resolution)[:, halo:-halo, halo:-halo]
-        valid = block.valid[halo:-halo, halo:-halo]
-        pixels = raw[:, valid].T
-        if len(pixels):
-            take = rng.choice(len(pixels), min(per_window, len(pixels)), replace=False)
-            chunks.append(pixels[np.sort(take)])
-        progress((i + 1) / len(windows), "sampling features")
+        pixels = raw[:, block.valid[halo:-halo, halo:-halo]].T
+        rng = np.random.default_rng([params.seed, i])
+        take = rng.choice(len(pixels), min(per_window, len(pixels)), replace=False)
+        return pixels[np.sort(take)]
+
+    chunks = []
+    with threadpool_limits(1), ThreadPoolExecutor(workers, thread_name_prefix="fit") as pool:
+        for i, pixels in enumerate(pool.map(sample, range(len(windows)), windows)):
+            if len(pixels):
+                chunks.append(pixels)
+            progress((i + 1) / len(windows), "sampling features")
     if not chunks:
         raise InvalidInput(f"scene {scene.name!r} has no valid pixels to fit features on")
     samples = np.concatenate(chunks).astype(np.float64)
@@ -151,7 +159,8 @@ def _block_stack(
     rows = slice(halo, halo + int(core.height))
     cols = slice(halo, halo + int(core.width))
     stack = feature_stack(np.ascontiguousarray(raw[:, rows, cols]), featureset)
-    stored = np.rint(stack * np.float32(1.0 / FEATURE_SCALE)).astype(np.int8)
+    stack *= np.float32(1.0 / FEATURE_SCALE)
+    stored = np.rint(stack, out=stack).astype(np.int8)
     stored[:, ~block.valid[rows, cols]] = FEATURE_NODATA
     return stored
 

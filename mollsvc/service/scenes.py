@@ -78,7 +78,9 @@ def ingest(
     registry = FeatureSetRegistry(store.data_dir)
 
     def finalize(scene: Scene, report: Progress) -> None:
-        fitted = featureset or fit_feature_set(scene, params, lambda f, m: report(0.1 * f, m))
+        fitted = featureset or fit_feature_set(
+            scene, params, progress=lambda f, m: report(0.1 * f, m)
+        )
         compute_features(scene, fitted, progress=lambda f, m: report(0.1 + 0.9 * f, m))
         scene.manifest["default_feature_set"] = fitted.id
         write_json_atomic(scene.folder / "scene.json", scene.manifest)
