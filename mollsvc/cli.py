@@ -17,6 +17,8 @@ from rasterio.crs import CRS
 from rasterio.enums import Resampling
 from tqdm import tqdm
 
+from mollsvc.cli_missions import add_mission_commands
+from mollsvc.errors import MollsvcError
 from mollsvc.features import FeatureParams
 from mollsvc.sample import sample_scene
 from mollsvc.service.previews import write_previews
@@ -199,6 +201,12 @@ def _common() -> argparse.ArgumentParser:
         help=f"block cache budget in MiB (default {DEFAULT_CACHE_BYTES >> 20})",
     )
     common.add_argument(
+        "--database-url",
+        default=argparse.SUPPRESS,
+        help="SQLAlchemy URL of the mission store (env MOLLSVC_DATABASE_URL, default SQLite "
+        "in the data dir)",
+    )
+    common.add_argument(
         "--json", action="store_true", default=argparse.SUPPRESS, help="JSON output"
     )
     return common
@@ -257,6 +265,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("name")
     p.set_defaults(func=_cmd_scene_info)
 
+    add_mission_commands(commands, common)
+
     p = commands.add_parser(
         "sample", parents=[common], help="ingest the bundled sample scene and write previews"
     )
@@ -270,6 +280,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     defaults = {
         "data_dir": os.environ.get("MOLLSVC_DATA_DIR", "mollsvc-data"),
         "cache_mb": DEFAULT_CACHE_BYTES >> 20,
+        "database_url": os.environ.get("MOLLSVC_DATABASE_URL"),
         "json": False,
     }
     for key, value in defaults.items():
@@ -277,7 +288,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             setattr(args, key, value)
     try:
         return args.func(args)
-    except (UsageError, TilesError) as exc:
+    except (UsageError, TilesError, MollsvcError) as exc:
         print(f"mollsvc: error: {exc}", file=sys.stderr)
         return 2
 

@@ -12,9 +12,11 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from affine import Affine
+from pyproj import Transformer
 from rasterio.crs import CRS
 from rasterio.windows import Window
 
@@ -151,3 +153,27 @@ def require_metric_crs(crs: CRS) -> CRS:
     if units not in ("metre", "meter", "m", "metres", "meters"):
         raise InvalidInput(f"scene CRS must have metre units, got '{units}' ({crs.to_string()})")
     return crs
+
+
+@lru_cache(maxsize=64)
+def _transformer(src: str, dst: str) -> Transformer:
+    return Transformer.from_crs(src, dst, always_xy=True)
+
+
+def transform_xy(
+    x: np.ndarray, y: np.ndarray, src: CRS | str, dst: CRS | str
+) -> tuple[np.ndarray, np.ndarray]:
+    """Points (x, y) in `src` → (x, y) in `dst` (pyproj, x = easting/longitude first).
+
+    The one CRS conversion of the project; raises InvalidInput for an unknown CRS.
+    """
+    src_s = src.to_wkt() if isinstance(src, CRS) else str(src)
+    dst_s = dst.to_wkt() if isinstance(dst, CRS) else str(dst)
+    if src_s == dst_s:
+        return np.asarray(x, np.float64), np.asarray(y, np.float64)
+    try:
+        transformer = _transformer(src_s, dst_s)
+    except Exception as exc:  # pyproj raises CRSError and ProjError subclasses
+        raise InvalidInput(f"cannot convert coordinates from {src!s:.60}: {exc}") from None
+    tx, ty = transformer.transform(np.asarray(x, np.float64), np.asarray(y, np.float64))
+    return np.asarray(tx), np.asarray(ty)

@@ -107,3 +107,26 @@ class RasterReader:
         offset = np.array([self.offsets[b] for b in band_idx], np.float32)[:, None, None]
         values = np.ma.getdata(stored).astype(np.float32) * scale + offset
         return np.ma.MaskedArray(values, mask=np.ma.getmaskarray(stored))
+
+    def gather(self, rows: np.ndarray, cols: np.ndarray) -> np.ma.MaskedArray:
+        """Values (n, bands) float32 at pixels (rows, cols) (n,), decoded with scale/offset;
+        masked where outside the raster or without data. Reads each block touched once."""
+        rows, cols = np.asarray(rows, np.int64), np.asarray(cols, np.int64)
+        out = np.zeros((len(rows), self.count), np.float32)
+        mask = np.ones((len(rows), self.count), bool)
+        inside = (rows >= 0) & (rows < self.height) & (cols >= 0) & (cols < self.width)
+        idx = np.flatnonzero(inside)
+        block_id = (rows[idx] // self.block_rows) * 1_000_000 + cols[idx] // self.block_cols
+        order = np.argsort(block_id, kind="stable")
+        idx, block_id = idx[order], block_id[order]
+        starts = np.flatnonzero(np.r_[True, block_id[1:] != block_id[:-1]])
+        scale = np.array(self.scales, np.float32)
+        offset = np.array(self.offsets, np.float32)
+        for start, stop in zip(starts, np.r_[starts[1:], len(idx)], strict=True):
+            sel = idx[start:stop]
+            br, bc = int(rows[sel[0]] // self.block_rows), int(cols[sel[0]] // self.block_cols)
+            blk = self.block(br, bc)
+            r, c = rows[sel] - br * self.block_rows, cols[sel] - bc * self.block_cols
+            out[sel] = np.ma.getdata(blk)[:, r, c].T * scale + offset
+            mask[sel] = np.ma.getmaskarray(blk)[:, r, c].T
+        return np.ma.MaskedArray(out, mask=mask)

@@ -1,0 +1,17 @@
+"""Online learners: scoped Bayesian linear regression, its evidence, and ARD (DESIGN.md §2)."""
+
+from mollsvc.learning.ard import ARDResult, ard
+from mollsvc.learning.blr import BayesianLinearModel, Posterior, SufficientStats, fuse
+from mollsvc.learning.evidence import EvidenceProfile, log_evidence, prior_precision
+
+__all__ = [
+    "ARDResult",
+    "BayesianLinearModel",
+    "EvidenceProfile",
+    "Posterior",
+    "SufficientStats",
+    "ard",
+    "fuse",
+    "log_evidence",
+    "prior_precision",
+]

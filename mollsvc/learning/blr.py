@@ -1,0 +1,419 @@
+"""Scoped Bayesian linear regression in information form (DESIGN.md §2).
+
+Model y = βᵀx + ε with ε ~ N(0, σ_l²); labels carry perception noise σ_g², so training
+uses s² = σ_l² + σ_g². Prior β ~ N(0, diag(α)⁻¹). The data statistics (G, b, yy, n) are the
+source of truth; the posterior Λ = diag(α) + G/s², β̂ = Λ⁻¹ b/s² is derived from them by
+Cholesky on demand. Learning adds to the statistics and unlearning subtracts from them; a
+covariance is never downdated.
+
+Units: x are feature values (rescaled to [-1, 1] by the feature set), y is ln cost.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Self
+
+import numpy as np
+import scipy.linalg
+import scipy.optimize
+from numpy.typing import ArrayLike, NDArray
+
+from mollsvc.learning.evidence import EvidenceProfile, log_evidence, prior_precision
+
+Array = NDArray[np.float64]
+
+DEFAULT_CHUNK_ROWS = 65536
+"""Rows per block in `predict`: keeps temporaries at ~k·0.5 MB while BLAS stays efficient."""
+
+
+def _two_sum(a: Array, b: Array) -> tuple[Array, Array]:
+    """Knuth's error-free addition: s + e == a + b exactly, s = fl(a + b)."""
+    s = a + b
+    bv = s - a
+    return s, (a - (s - bv)) + (b - bv)
+
+
+@dataclass(eq=False)
+class SufficientStats:
+    """Weighted data statistics of a linear-Gaussian model, exactly reversible.
+
+    G (k, k) = Σ w x xᵀ, b (k,) = Σ w x y, yy = Σ w y², n = Σ w, sy = Σ w y (float64).
+    Each is the high part (the float64 rounding) of a double-double accumulator whose low
+    parts live in `compensation` (packed as G, b, yy, n, sy). Accumulation error is then
+    ~1e-32 of the magnitudes added, so unlearning what was learned, in any order, restores
+    the statistics to float64 rounding instead of leaving drift that grows with the number of
+    updates and that the posterior amplifies once most of the data is gone.
+    """
+
+    G: Array
+    b: Array
+    yy: float = 0.0
+    n: float = 0.0
+    sy: float = 0.0
+    compensation: Array | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        self.G = np.array(self.G, dtype=np.float64)
+        self.b = np.array(self.b, dtype=np.float64)
+        k = self.b.shape[0] if self.b.ndim == 1 else -1
+        if self.b.ndim != 1 or self.G.shape != (k, k):
+            raise ValueError(f"need G (k, k) and b (k,), got {self.G.shape} and {self.b.shape}")
+        self.yy, self.n, self.sy = float(self.yy), float(self.n), float(self.sy)
+        size = k * k + k + 3
+        if self.compensation is None:
+            self.compensation = np.zeros(size)
+        self.compensation = np.array(self.compensation, dtype=np.float64)
+        if self.compensation.shape != (size,):
+            raise ValueError(f"compensation must have shape ({size},)")
+        # Incremented on every change, so a model can cache its posterior safely.
+        self.version = 0
+
+    @classmethod
+    def zeros(cls, k: int) -> Self:
+        """Statistics of no data for k features."""
+        return cls(np.zeros((k, k)), np.zeros(k))
+
+    @property
+    def k(self) -> int:
+        """Number of features."""
+        return self.b.shape[0]
+
+    def learn(self, X: ArrayLike, y: ArrayLike, w: ArrayLike | None = None) -> Self:
+        """Add examples. X (m, k) or (k,), y (m,) or scalar (ln cost), w (m,) >= 0, default 1.
+
+        Batch terms are formed in float64 (X.T @ X by BLAS; float32 features multiply
+        exactly) and added to the compensated accumulator.
+        """
+        self._accumulate(self._batch_terms(X, y, w))
+        return self
+
+    def unlearn(self, X: ArrayLike, y: ArrayLike, w: ArrayLike | None = None) -> Self:
+        """Subtract examples previously learned; same shapes as `learn`.
+
+        Unlearning the same rows in the same batches as they were learned (e.g. one example
+        at a time) cancels their terms exactly; a different batching agrees to the float64
+        rounding of the batch products (~1e-16 of their size).
+        """
+        self._accumulate(-self._batch_terms(X, y, w))
+        return self
+
+    def __add__(self, other: SufficientStats) -> SufficientStats:
+        """Statistics of the union of both data sets."""
+        if other.k != self.k:
+            raise ValueError(f"cannot add statistics of {other.k} features to {self.k}")
+        out = self.copy()
+        out._accumulate(other._packed(), other.compensation)
+        return out
+
+    def copy(self) -> SufficientStats:
+        """An independent copy."""
+        return SufficientStats(self.G, self.b, self.yy, self.n, self.sy, self.compensation)
+
+    def to_arrays(self) -> dict[str, Array]:
+        """The exact state as a dict of float64 arrays (for np.savez, a database blob...)."""
+        return {
+            "G": self.G.copy(),
+            "b": self.b.copy(),
+            "yy": np.float64(self.yy),
+            "n": np.float64(self.n),
+            "sy": np.float64(self.sy),
+            "compensation": self.compensation.copy(),
+        }
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, ArrayLike]) -> Self:
+        """Inverse of `to_arrays`; extra keys are ignored."""
+        return cls(
+            arrays["G"],
+            arrays["b"],
+            float(arrays["yy"]),
+            float(arrays["n"]),
+            float(arrays["sy"]),
+            arrays["compensation"],
+        )
+
+    def _batch_terms(self, X: ArrayLike, y: ArrayLike, w: ArrayLike | None) -> Array:
+        """Packed (G, b, yy, n, sy) terms of one batch, float64."""
+        X = np.asarray(X, dtype=np.float64)
+        y = np.asarray(y, dtype=np.float64)
+        if X.ndim == 1:
+            X, y = X[None, :], y.reshape(1)
+        m = X.shape[0]
+        if X.ndim != 2 or X.shape[1] != self.k or y.shape != (m,):
+            raise ValueError(f"need X (m, {self.k}) and y (m,), got X {X.shape} and y {y.shape}")
+        if w is None:
+            gram = X.T @ X
+            wy = y
+            n = float(m)
+        else:
+            w = np.asarray(w, dtype=np.float64).reshape(-1)
+            if w.shape != (m,) or not (np.isfinite(w).all() and (w >= 0).all()):
+                raise ValueError(f"weights must be finite, >= 0 and of shape ({m},)")
+            xs = X * np.sqrt(w)[:, None]
+            gram = xs.T @ xs
+            wy = w * y
+            n = float(w.sum())
+        # BLAS may not return an exactly symmetric product; Cholesky reads one triangle only.
+        gram = 0.5 * (gram + gram.T)
+        terms = np.concatenate([gram.ravel(), X.T @ wy, [wy @ y, n, wy.sum()]])
+        # Any NaN or inf in X or y reaches diag(G) or yy, so checking the k² terms suffices.
+        if not np.isfinite(terms).all():
+            raise ValueError("features and labels must be finite (and their squares < 1e308)")
+        return terms
+
+    def _packed(self) -> Array:
+        return np.concatenate([self.G.ravel(), self.b, [self.yy, self.n, self.sy]])
+
+    def _accumulate(self, terms: Array, terms_low: Array | None = None) -> None:
+        """Add a packed double-double (terms + terms_low) to the accumulator."""
+        hi, err = _two_sum(self._packed(), terms)
+        err = err + self.compensation
+        if terms_low is not None:
+            err = err + terms_low
+        hi, lo = _two_sum(hi, err)
+        k = self.k
+        self.G = hi[: k * k].reshape(k, k)
+        self.b = hi[k * k : k * k + k]
+        self.yy, self.n, self.sy = (float(v) for v in hi[k * k + k :])
+        self.compensation = lo
+        self.version += 1
+
+
+@dataclass(frozen=True)
+class Posterior:
+    """Gaussian posterior of β: mean (k,) and lower Cholesky factor `chol` (k, k) of Λ = L Lᵀ."""
+
+    mean: Array
+    chol: Array
+
+    def covariance(self) -> Array:
+        """V = Λ⁻¹ (k, k)."""
+        k = self.mean.shape[0]
+        v = scipy.linalg.cho_solve((self.chol, True), np.eye(k))
+        return 0.5 * (v + v.T)
+
+    def predict(
+        self,
+        X: ArrayLike,
+        sigma_l: float,
+        return_std: bool = True,
+        chunk_rows: int = DEFAULT_CHUNK_ROWS,
+    ) -> NDArray[np.floating] | tuple[NDArray[np.floating], NDArray[np.floating]]:
+        """Predictive mean μ = xᵀβ̂ and σ_p = sqrt(σ_l² + xᵀVx) of ln cost.
+
+        X (..., k), e.g. (N, k) or a (rows, cols, k) feature raster, float32 or float64;
+        computed in that dtype (float32 carries ~1e-6 relative error), other dtypes as float64.
+        Returns μ (...) and, if return_std, σ_p (...). Rows are processed in blocks of
+        `chunk_rows`, each one GEMM X @ [L⁻ᵀ | β̂] giving L⁻¹x and μ together, with
+        xᵀVx = |L⁻¹x|² (never negative).
+        """
+        X = np.asarray(X)
+        if X.dtype not in (np.float32, np.float64):
+            X = X.astype(np.float64)
+        k = self.mean.shape[0]
+        if X.shape[-1:] != (k,):
+            raise ValueError(f"need features (..., {k}), got shape {X.shape}")
+        lead = X.shape[:-1]
+        flat = X.reshape(-1, k)
+        dtype = X.dtype
+        if not return_std:
+            return (flat @ self.mean.astype(dtype)).reshape(lead)
+        # W = [L⁻ᵀ | β̂]: row block X @ W holds (L⁻¹x)ᵀ in its first k columns, μ in the last.
+        linv = scipy.linalg.solve_triangular(self.chol, np.eye(k), lower=True)
+        W = np.concatenate([linv.T, self.mean[:, None]], axis=1).astype(dtype)
+        var_l = dtype.type(float(sigma_l) ** 2)
+        N = flat.shape[0]
+        mean = np.empty(N, dtype)
+        std = np.empty(N, dtype)
+        chunk_rows = max(1, int(chunk_rows))
+        block = np.empty((min(chunk_rows, N), k + 1), dtype)
+        for start in range(0, N, chunk_rows):
+            stop = min(start + chunk_rows, N)
+            r = block[: stop - start]
+            np.matmul(flat[start:stop], W, out=r)
+            mean[start:stop] = r[:, k]
+            z = r[:, :k]
+            var = np.einsum("ij,ij->i", z, z)
+            var += var_l
+            np.sqrt(var, out=std[start:stop])
+        return mean.reshape(lead), std.reshape(lead)
+
+
+class BayesianLinearModel:
+    """Bayesian linear map from features to ln cost, learned and unlearned online.
+
+    alpha: prior precision of β, a scalar (isotropic) or (k,) per feature (1/ln-cost²).
+    sigma_l: model noise σ_l (ln cost), the spread of true log cost around βᵀx.
+    sigma_g: perception label noise σ_g (ln cost). Training noise is s² = σ_l² + σ_g².
+    stats: the data statistics (default: no data). Learning into them directly, replacing
+    them or changing a hyperparameter all invalidate the cached posterior.
+    """
+
+    def __init__(
+        self,
+        n_features: int,
+        *,
+        alpha: float | ArrayLike = 1.0,
+        sigma_l: float = 0.5,
+        sigma_g: float = 0.25,
+        stats: SufficientStats | None = None,
+    ):
+        self.alpha = alpha
+        self.sigma_l = sigma_l
+        self.sigma_g = sigma_g
+        self.stats = SufficientStats.zeros(n_features) if stats is None else stats
+        if self.stats.k != n_features:
+            raise ValueError(f"stats have {self.stats.k} features, model {n_features}")
+        if not (sigma_l >= 0 and sigma_g >= 0 and self.noise_var > 0):
+            raise ValueError(f"need sigma_l, sigma_g >= 0, not both 0; got {sigma_l}, {sigma_g}")
+        self.prior_precision()  # validates alpha
+        self._cache: tuple[tuple, Posterior] | None = None
+
+    @property
+    def n_features(self) -> int:
+        """k, the number of features (a constant feature included if the caller adds one)."""
+        return self.stats.k
+
+    @property
+    def noise_var(self) -> float:
+        """Training noise s² = σ_l² + σ_g² (ln cost²)."""
+        return float(self.sigma_l) ** 2 + float(self.sigma_g) ** 2
+
+    def prior_precision(self) -> Array:
+        """diag(A), the prior precision per feature (k,)."""
+        return prior_precision(self.alpha, self.n_features)
+
+    def learn(self, X: ArrayLike, y: ArrayLike, w: ArrayLike | None = None) -> Self:
+        """Learn examples: X (m, k) or (k,) features, y (m,) ln cost, w (m,) weights >= 0."""
+        self.stats.learn(X, y, w)
+        return self
+
+    def unlearn(self, X: ArrayLike, y: ArrayLike, w: ArrayLike | None = None) -> Self:
+        """Unlearn previously learned examples (exact subtraction); shapes as `learn`."""
+        self.stats.unlearn(X, y, w)
+        return self
+
+    def posterior(self) -> Posterior:
+        """β̂ (k,) and the Cholesky factor of Λ = diag(α) + G/s², cached until anything changes.
+
+        Raises ValueError if Λ is not positive definite, which only happens when examples
+        were unlearned that had never been learned.
+        """
+        a = self.prior_precision()
+        s2 = self.noise_var
+        if not s2 > 0:
+            raise ValueError("sigma_l² + sigma_g² must be > 0")
+        key = (self.stats, self.stats.version, a.tobytes(), s2)
+        cached = self._cache
+        if cached is not None and cached[0][0] is key[0] and cached[0][1:] == key[1:]:
+            return cached[1]
+        lam = self.stats.G / s2
+        lam[np.diag_indices_from(lam)] += a
+        try:
+            chol = np.linalg.cholesky(lam)
+        except np.linalg.LinAlgError as exc:
+            raise ValueError(
+                "posterior precision is not positive definite: were examples unlearned "
+                "that had not been learned?"
+            ) from exc
+        mean = scipy.linalg.cho_solve((chol, True), self.stats.b / s2)
+        post = Posterior(mean, chol)
+        self._cache = (key, post)
+        return post
+
+    def covariance(self) -> Array:
+        """Posterior covariance V = Λ⁻¹ of β (k, k)."""
+        return self.posterior().covariance()
+
+    def predict(
+        self,
+        X: ArrayLike,
+        return_std: bool = True,
+        chunk_rows: int = DEFAULT_CHUNK_ROWS,
+    ) -> NDArray[np.floating] | tuple[NDArray[np.floating], NDArray[np.floating]]:
+        """Predictive mean μ = xᵀβ̂ and σ_p = sqrt(σ_l² + xᵀVx) of ln cost; see
+        `Posterior.predict` (X (..., k) float32 or float64)."""
+        k = self.n_features
+        if np.shape(X)[-1:] != (k,):
+            raise ValueError(f"need features (..., {k}), got shape {np.shape(X)}")
+        return self.posterior().predict(X, self.sigma_l, return_std, chunk_rows)
+
+    def log_evidence(self) -> float:
+        """log p(y_1..y_n) (nats) of the learned labels under the prior and noise s².
+
+        Weights count as copies of an example (see `mollsvc.learning.evidence`).
+        """
+        st = self.stats
+        return float(log_evidence(st.G, st.b, st.yy, st.n, self.prior_precision(), self.noise_var))
+
+    def ml2_sigma_l(self, candidates: ArrayLike | None = None) -> float:
+        """Set σ_l to the value maximising the evidence (ML-II), σ_g and α held fixed.
+
+        candidates: σ_l values (ln cost) to choose from. Default: a log grid over
+        [1e-3, 10] refined by bounded Brent search around the best grid point. Each candidate
+        costs O(k) after one eigendecomposition. Returns the chosen σ_l.
+        """
+        st = self.stats
+        if st.n <= 0:
+            raise ValueError("ML-II needs learned examples; there are none")
+        profile = EvidenceProfile(st.G, st.b, st.yy, st.n, self.prior_precision())
+        var_g = float(self.sigma_g) ** 2
+        grid = np.geomspace(1e-3, 10.0, 121) if candidates is None else candidates
+        grid = np.asarray(grid, dtype=np.float64).reshape(-1)
+        if grid.size == 0 or not np.all(np.isfinite(grid) & (grid >= 0)):
+            raise ValueError("sigma_l candidates must be finite and >= 0")
+        i = int(np.argmax(profile(grid**2 + var_g)))
+        best = float(grid[i])
+        if candidates is None:
+            lo, hi = np.log(grid[max(i - 1, 0)]), np.log(grid[min(i + 1, grid.size - 1)])
+            res = scipy.optimize.minimize_scalar(
+                lambda t: -float(profile(np.exp(2.0 * t) + var_g)),
+                bounds=(lo, hi),
+                method="bounded",
+                options={"xatol": 1e-7},
+            )
+            if -res.fun >= profile(best**2 + var_g):
+                best = float(np.exp(res.x))
+        self.sigma_l = best
+        return best
+
+    def to_arrays(self) -> dict[str, Array]:
+        """Hyperparameters and statistics as a dict of float64 arrays (exact round trip)."""
+        return {
+            "alpha": np.array(self.alpha, dtype=np.float64),
+            "sigma_l": np.float64(self.sigma_l),
+            "sigma_g": np.float64(self.sigma_g),
+            **self.stats.to_arrays(),
+        }
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, ArrayLike]) -> Self:
+        """Inverse of `to_arrays`."""
+        stats = SufficientStats.from_arrays(arrays)
+        alpha = np.asarray(arrays["alpha"], dtype=np.float64)
+        return cls(
+            stats.k,
+            alpha=float(alpha) if alpha.ndim == 0 else alpha,
+            sigma_l=float(arrays["sigma_l"]),
+            sigma_g=float(arrays["sigma_g"]),
+            stats=stats,
+        )
+
+
+def fuse(
+    mu: ArrayLike, var_p: ArrayLike, y_direct: ArrayLike, var_direct: ArrayLike
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Precision-weighted product of N(mu, var_p) and N(y_direct, var_direct), elementwise.
+
+    All arguments broadcast (ln cost, ln cost²). Returns the fused mean and variance
+    1/(1/var_p + 1/var_direct). Where var_direct is inf there is no direct estimate: the
+    prediction passes through and y_direct (e.g. NaN) is ignored.
+    """
+    mu, var_p = np.asarray(mu, dtype=np.float64), np.asarray(var_p, dtype=np.float64)
+    y_direct = np.asarray(y_direct, dtype=np.float64)
+    prec_d = 1.0 / np.asarray(var_direct, dtype=np.float64)
+    prec_p = 1.0 / var_p
+    var = 1.0 / (prec_p + prec_d)
+    direct = np.where(prec_d > 0, y_direct * prec_d, 0.0)
+    return var * (mu * prec_p + direct), var

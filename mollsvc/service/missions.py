@@ -1,0 +1,508 @@
+"""Mission service: create and open missions, ingest sample batches, predict, select features.
+
+Frames: samples arrive as (x, y) in a given CRS (default the scene's); they map to scene
+cells (row, col) on the scene grid. The ledger is kept in that vehicle frame; the mission's
+alignment offset (east, north metres) says where on the imagery a cell's features are read:
+features of cell (r, c) come from (r + Δr, c + Δc), `shift_cells(offset)`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import uuid
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from rasterio.windows import Window
+
+from mollsvc.costs import from_log_cost, to_log_cost, valid_cost_mask
+from mollsvc.errors import IncompatibleFeatureSet, InvalidParameters, InvalidSamples
+from mollsvc.features import FeatureSet
+from mollsvc.learning import ARDResult, BayesianLinearModel, Posterior, SufficientStats, ard
+from mollsvc.ledger import CellExamples, LedgerPolicy, merge
+from mollsvc.service.features import feature_layer_name
+from mollsvc.service.scenes import FeatureSetRegistry
+from mollsvc.store import MissionRecord, MissionStore
+from tiles.cache import DEFAULT_CACHE_BYTES, BlockCache
+from tiles.grid import transform_xy
+from tiles.store import Scene, SceneStore
+
+log = logging.getLogger(__name__)
+
+MAX_BATCH_SAMPLES = 100_000
+STATS_RTOL = 1e-9
+
+
+@dataclass(frozen=True)
+class Hyperparameters:
+    """A mission's learning settings (ln-cost units unless stated).
+
+    alpha: prior precision of each weight (scalar: isotropic; list: one per feature);
+    sigma_l: model noise σ_l; sigma_g: perception label noise σ_g;
+    max_range_m / range_bucket_m: the ledger policy (metres);
+    confidence_sigma: predictions with σ_p below this are confident.
+    """
+
+    alpha: float | list[float] = 0.1
+    sigma_l: float = 0.7
+    sigma_g: float = 0.5
+    max_range_m: float = 12.0
+    range_bucket_m: float = 0.5
+    confidence_sigma: float = 1.0
+
+    def __post_init__(self) -> None:
+        alphas = np.atleast_1d(np.asarray(self.alpha, np.float64))
+        checks = {
+            "alpha": bool(np.all(np.isfinite(alphas) & (alphas > 0))),
+            "sigma_l": math.isfinite(self.sigma_l) and self.sigma_l >= 0,
+            "sigma_g": math.isfinite(self.sigma_g) and self.sigma_g >= 0,
+            "max_range_m": math.isfinite(self.max_range_m) and self.max_range_m > 0,
+            "range_bucket_m": math.isfinite(self.range_bucket_m) and self.range_bucket_m > 0,
+            "confidence_sigma": self.confidence_sigma > 0,
+        }
+        bad = [k for k, ok in checks.items() if not ok]
+        if bad:
+            raise InvalidParameters(
+                f"invalid {', '.join(bad)}: alpha must be > 0, sigma_l and sigma_g >= 0 "
+                "(not both 0), max_range_m, range_bucket_m and confidence_sigma > 0"
+            )
+        if self.sigma_l == 0 and self.sigma_g == 0:
+            raise InvalidParameters("sigma_l and sigma_g cannot both be 0")
+
+    @property
+    def policy(self) -> LedgerPolicy:
+        return LedgerPolicy(self.max_range_m, self.range_bucket_m)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Hyperparameters:
+        return cls(**d)
+
+
+@dataclass
+class SampleBatch:
+    """Perception estimates: x, y (n,) in `crs` (default the scene's), cost (n,) distance
+    ratio, range_m (n,) metres from the vehicle. `batch_id` makes retries idempotent."""
+
+    batch_id: str
+    x: np.ndarray
+    y: np.ndarray
+    cost: np.ndarray
+    range_m: np.ndarray
+    crs: str | None = None
+
+    @classmethod
+    def from_rows(cls, batch_id: str, rows: object, crs: str | None = None) -> SampleBatch:
+        """From rows [[x, y, cost, range_m], …]."""
+        try:
+            arr = np.asarray(rows, np.float64).reshape(-1, 4)
+        except (ValueError, TypeError):
+            raise InvalidSamples(
+                "samples must be rows of 4 numbers [x, y, cost, range_m]"
+            ) from None
+        return cls(batch_id, arr[:, 0], arr[:, 1], arr[:, 2], arr[:, 3], crs)
+
+
+@dataclass
+class IngestResult:
+    """Counts of one batch. accepted = learned or averaged or ignored as farther than the
+    cell's best; ignored_range = beyond max range; rejected: by reason, never learned."""
+
+    batch_id: str
+    duplicate: bool
+    received: int
+    accepted: int
+    ignored_range: int
+    rejected: dict[str, int]
+    new_cells: int
+    replaced: int
+    averaged: int
+    ignored_farther: int
+    model_version: int
+    n_examples: int = 0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class Prediction:
+    """Prior cost on a window of the scene grid: cost (rows, cols) float32 distance ratio
+    (NaN where no features), sigma (rows, cols) float32 σ_p in ln cost, confident bool."""
+
+    window: Window
+    cost: np.ndarray
+    sigma: np.ndarray
+    confident: np.ndarray
+    model_version: int
+    mu: np.ndarray = field(repr=False, default=None)
+
+
+def shift_cells(offset_x: float, offset_y: float, resolution: float) -> tuple[int, int]:
+    """(Δrow, Δcol) of imagery cells for an offset (east, north metres): the cell whose
+    centre is nearest to the cell centre plus the offset."""
+    return math.floor(0.5 - offset_y / resolution), math.floor(0.5 + offset_x / resolution)
+
+
+class MissionService:
+    """Missions over the scenes of one data directory."""
+
+    def __init__(self, scenes: SceneStore, missions: MissionStore) -> None:
+        self.scenes = scenes
+        self.missions = missions
+        self.featuresets = FeatureSetRegistry(scenes.data_dir)
+        self._models: dict[str, tuple[int, BayesianLinearModel]] = {}
+        self._verified: set[str] = set()
+        self._lock = threading.Lock()
+
+    @classmethod
+    def open(
+        cls,
+        data_dir: str | Path,
+        database_url: str | None = None,
+        cache_bytes: int = DEFAULT_CACHE_BYTES,
+    ) -> MissionService:
+        scenes = SceneStore(data_dir, BlockCache(cache_bytes))
+        return cls(scenes, MissionStore.for_data_dir(data_dir, database_url))
+
+    # --- missions -------------------------------------------------------------------------
+
+    def create_mission(
+        self,
+        scene: str,
+        hyper: Hyperparameters | None = None,
+        featureset_id: str | None = None,
+    ) -> MissionRecord:
+        """A new mission on `scene` with its default (or the given) feature set."""
+        hyper = hyper or Hyperparameters()
+        sc = self.scenes.open(scene)
+        fs_id = featureset_id or sc.manifest.get("default_feature_set")
+        if fs_id is None or feature_layer_name(fs_id) not in sc.layers:
+            raise IncompatibleFeatureSet(
+                f"scene {scene!r} has no feature stack for {fs_id or 'any feature set'}; "
+                f"available: {', '.join(self._scene_featuresets(sc)) or 'none'}"
+            )
+        k = len(self.featuresets.load(fs_id).names)
+        alpha = hyper.alpha
+        if isinstance(alpha, list) and len(alpha) != k:
+            raise InvalidParameters(f"alpha has {len(alpha)} values; the feature set has {k}")
+        record = MissionRecord(
+            id=f"m{uuid.uuid4().hex[:12]}",
+            scene=scene,
+            featureset_id=fs_id,
+            params=hyper.to_dict(),
+            stats=SufficientStats.zeros(k),
+        )
+        self.missions.create(record)
+        self._verified.add(record.id)
+        return record
+
+    def mission(self, mission_id: str) -> MissionRecord:
+        """The mission; the first time in this process its statistics are checked against
+        a rebuild from the ledger (and replaced by it, with a warning, if they differ)."""
+        if mission_id not in self._verified:
+            self.verify(mission_id)
+        return self.missions.get(mission_id)
+
+    def hyper(self, record: MissionRecord) -> Hyperparameters:
+        return Hyperparameters.from_dict(record.params)
+
+    def featureset(self, record: MissionRecord) -> FeatureSet:
+        return self.featuresets.load(record.featureset_id)
+
+    def _scene_featuresets(self, scene: Scene) -> list[str]:
+        return [ly.source for ly in scene.layers.values() if ly.kind == "features" and ly.source]
+
+    # --- features of cells ----------------------------------------------------------------
+
+    def cell_features(
+        self, scene: Scene, featureset_id: str, cells: np.ndarray, offset: tuple[float, float]
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Features (m, k) float64 of vehicle-frame cells under `offset`, and validity (m,)."""
+        reader = scene.reader(feature_layer_name(featureset_id))
+        rows, cols = np.divmod(np.asarray(cells, np.int64), scene.grid.width)
+        d_row, d_col = shift_cells(*offset, scene.grid.resolution)
+        values = reader.gather(rows + d_row, cols + d_col)
+        valid = ~np.ma.getmaskarray(values).any(axis=1)
+        return np.ma.getdata(values).astype(np.float64), valid
+
+    def rebuild_stats(self, record: MissionRecord, rows: CellExamples) -> SufficientStats:
+        """Statistics recomputed from ledger rows (all of the mission's, in cell order)."""
+        stats = SufficientStats.zeros(record.stats.k)
+        if len(rows):
+            scene = self.scenes.open(record.scene)
+            X, _ = self.cell_features(
+                scene, record.featureset_id, rows.cells, (record.offset_x, record.offset_y)
+            )
+            stats.learn(X, rows.y)
+        return stats
+
+    def verify(self, mission_id: str) -> bool:
+        """True if the stored statistics equal a rebuild from the ledger; else fix them."""
+        with self.missions.transaction(mission_id) as txn:
+            record = txn.record
+            rebuilt = self.rebuild_stats(record, txn.all_rows())
+            same = _stats_close(record.stats, rebuilt)
+            if not same:
+                log.warning(
+                    "mission %s: stored statistics differ from the ledger; rebuilt them",
+                    mission_id,
+                )
+                txn.save(record.evolve(stats=rebuilt, version=record.version + 1))
+        self._verified.add(mission_id)
+        return same
+
+    # --- ingest ---------------------------------------------------------------------------
+
+    def ingest(self, mission_id: str, batch: SampleBatch) -> IngestResult:
+        """Apply a batch in one transaction; a batch id seen before changes nothing and
+        returns the counts it had (with `duplicate` set)."""
+        if not batch.batch_id or len(batch.batch_id) > 128:
+            raise InvalidSamples("batch_id must be a non-empty string of at most 128 characters")
+        n = len(batch.x)
+        if not (len(batch.y) == len(batch.cost) == len(batch.range_m) == n):
+            raise InvalidSamples("x, y, cost and range_m must have the same length")
+        if n > MAX_BATCH_SAMPLES:
+            raise InvalidSamples(f"{n} samples in one batch; at most {MAX_BATCH_SAMPLES}")
+        record = self.mission(mission_id)
+        scene = self.scenes.open(record.scene)
+        hyper = self.hyper(record)
+        policy = hyper.policy
+        grid = scene.grid
+        finite = (
+            np.isfinite(batch.x)
+            & np.isfinite(batch.y)
+            & np.isfinite(batch.range_m)
+            & (batch.range_m >= 0)
+        )
+        good_cost = valid_cost_mask(batch.cost)
+        x, y = transform_xy(
+            np.where(finite, batch.x, 0.0),
+            np.where(finite, batch.y, 0.0),
+            batch.crs or grid.crs,
+            grid.crs,
+        )
+        rows, cols = grid.xy_to_rowcol(x, y)
+        inside = grid.contains(rows, cols) & finite
+        in_range = batch.range_m <= policy.max_range_m
+        usable = finite & good_cost & inside & in_range
+        cells = rows[usable] * grid.width + cols[usable]
+        rejected = {
+            "non_finite": int((~finite).sum()),
+            "bad_cost": int((finite & ~good_cost).sum()),
+            "outside_scene": int((finite & good_cost & ~inside).sum()),
+        }
+        ignored_range = int((finite & good_cost & inside & ~in_range).sum())
+        log_cost = to_log_cost(batch.cost[usable])
+        buckets = policy.bucket(batch.range_m[usable])
+
+        with self.missions.transaction(mission_id) as txn:
+            previous = txn.applied_batch(batch.batch_id)
+            if previous is not None:
+                return IngestResult(**{**previous, "duplicate": True})
+            record = txn.record
+            X, has_features = self.cell_features(
+                scene, record.featureset_id, cells, (record.offset_x, record.offset_y)
+            )
+            # cells whose imagery (under the offset) has no features cannot be learned
+            rejected["outside_scene"] += int((~has_features).sum())
+            cells, log_cost, buckets = (
+                cells[has_features],
+                log_cost[has_features],
+                buckets[has_features],
+            )
+            feature_of = dict(zip(cells.tolist(), X[has_features], strict=True))
+            update = merge(txn.ledger_rows(cells), cells, buckets, log_cost)
+            stats = record.stats.copy()
+            if len(update.unlearn):
+                stats.unlearn(_rows_features(feature_of, update.unlearn), update.unlearn.y)
+            if len(update.learn):
+                stats.learn(_rows_features(feature_of, update.learn), update.learn.y)
+            changed = len(update.learn) > 0
+            version = record.version + 1 if changed else record.version
+            txn.write_rows(update.learn)
+            result = IngestResult(
+                batch_id=batch.batch_id,
+                duplicate=False,
+                received=n,
+                accepted=len(cells),
+                ignored_range=ignored_range,
+                rejected=rejected,
+                new_cells=update.new_cells,
+                replaced=update.replaced,
+                averaged=update.averaged,
+                ignored_farther=update.ignored_farther,
+                model_version=version,
+                n_examples=round(stats.n),
+            )
+            txn.record_batch(batch.batch_id, version, result.to_dict())
+            txn.save(
+                record.evolve(
+                    stats=stats,
+                    version=version,
+                    n_batches=record.n_batches + 1,
+                    n_samples=record.n_samples + n,
+                )
+            )
+        return result
+
+    # --- prediction -----------------------------------------------------------------------
+
+    def model(self, record: MissionRecord) -> BayesianLinearModel:
+        """The mission's learner at its stored version (cached per version)."""
+        with self._lock:
+            cached = self._models.get(record.id)
+            if cached is not None and cached[0] == record.version:
+                return cached[1]
+        hyper = self.hyper(record)
+        model = BayesianLinearModel(
+            record.stats.k,
+            alpha=np.asarray(hyper.alpha) if isinstance(hyper.alpha, list) else hyper.alpha,
+            sigma_l=hyper.sigma_l,
+            sigma_g=hyper.sigma_g,
+            stats=record.stats,
+        )
+        model.posterior()
+        with self._lock:
+            self._models[record.id] = (record.version, model)
+        return model
+
+    def predict(self, mission_id: str, window: Window) -> Prediction:
+        """Prior cost, σ_p and confidence on a window of the scene grid (any position)."""
+        record = self.mission(mission_id)
+        scene = self.scenes.open(record.scene)
+        model = self.model(record)
+        return predict_window(
+            scene,
+            record.featureset_id,
+            model,
+            window,
+            (record.offset_x, record.offset_y),
+            self.hyper(record).confidence_sigma,
+            record.version,
+        )
+
+    # --- stats, ARD, snapshots --------------------------------------------------------------
+
+    def summary(self, mission_id: str) -> dict:
+        record = self.mission(mission_id)
+        model = self.model(record)
+        fs = self.featureset(record)
+        post = model.posterior()
+        return {
+            "id": record.id,
+            "scene": record.scene,
+            "feature_set": record.featureset_id,
+            "hyperparameters": record.params,
+            "offset_m": [record.offset_x, record.offset_y],
+            "model_version": record.version,
+            "batches": record.n_batches,
+            "samples_received": record.n_samples,
+            "examples": round(record.stats.n),
+            "log_evidence": model.log_evidence() if record.stats.n > 0 else 0.0,
+            "weights": dict(zip(fs.names, post.mean.tolist(), strict=True)),
+            "created_at": record.created_at,
+            "updated_at": record.updated_at,
+        }
+
+    def feature_selection(self, mission_id: str) -> tuple[ARDResult, list[str]]:
+        """ARD on the mission's statistics: the result and the names of the kept features."""
+        record = self.mission(mission_id)
+        if record.stats.n < 2:
+            raise InvalidParameters("feature selection needs at least 2 learned examples")
+        result = ard(record.stats)
+        names = self.featureset(record).names
+        return result, [names[i] for i in result.indices]
+
+    def snapshot(self, mission_id: str) -> str:
+        """Freeze the mission's model (β̂, V, feature set, version); returns the snapshot id."""
+        record = self.mission(mission_id)
+        model = self.model(record)
+        post = model.posterior()
+        snapshot_id = f"s{uuid.uuid4().hex[:12]}"
+        self.missions.save_snapshot(
+            snapshot_id,
+            record.id,
+            record.version,
+            record.featureset_id,
+            {
+                "mean": post.mean,
+                "chol": post.chol,
+                "sigma_l": np.float64(model.sigma_l),
+                "confidence_sigma": np.float64(self.hyper(record).confidence_sigma),
+            },
+        )
+        return snapshot_id
+
+    def predict_snapshot(self, snapshot_id: str, scene_name: str, window: Window) -> Prediction:
+        """A snapshot's prediction on a window of another scene with the same feature set."""
+        meta, arrays = self.missions.snapshot(snapshot_id)
+        scene = self.scenes.open(scene_name)
+        if feature_layer_name(meta["featureset_id"]) not in scene.layers:
+            raise IncompatibleFeatureSet(
+                f"snapshot {snapshot_id} uses feature set {meta['featureset_id']}; scene "
+                f"{scene_name!r} has {', '.join(self._scene_featuresets(scene)) or 'none'}"
+            )
+        model = FrozenModel(Posterior(arrays["mean"], arrays["chol"]), float(arrays["sigma_l"]))
+        return predict_window(
+            scene,
+            meta["featureset_id"],
+            model,
+            window,
+            (0.0, 0.0),
+            float(arrays["confidence_sigma"]),
+            meta["version"],
+        )
+
+
+class FrozenModel:
+    """A snapshot's posterior and σ_l: predicts like a mission's model, learns nothing."""
+
+    def __init__(self, posterior: Posterior, sigma_l: float) -> None:
+        self.posterior, self.sigma_l = posterior, sigma_l
+
+    def predict(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.posterior.predict(X, self.sigma_l)
+
+
+def predict_window(
+    scene: Scene,
+    featureset_id: str,
+    model: BayesianLinearModel | FrozenModel,
+    window: Window,
+    offset: tuple[float, float],
+    confidence_sigma: float,
+    version: int,
+) -> Prediction:
+    """Prediction on `window` of the scene grid, features read through the paging cache."""
+    d_row, d_col = shift_cells(*offset, scene.grid.resolution)
+    shifted = Window(window.col_off + d_col, window.row_off + d_row, window.width, window.height)
+    values = scene.reader(feature_layer_name(featureset_id)).read_values(shifted)
+    valid = ~np.ma.getmaskarray(values).any(axis=0)
+    k, rows, cols = values.shape
+    X = np.ascontiguousarray(np.moveaxis(np.ma.getdata(values), 0, -1).reshape(-1, k))
+    mu, sigma = model.predict(X)
+    mu = mu.reshape(rows, cols).astype(np.float32)
+    sigma = sigma.reshape(rows, cols).astype(np.float32)
+    cost = np.where(valid, from_log_cost(mu), np.nan).astype(np.float32)
+    sigma = np.where(valid, sigma, np.nan).astype(np.float32)
+    return Prediction(window, cost, sigma, valid & (sigma < confidence_sigma), version, mu)
+
+
+def _rows_features(feature_of: dict, rows: CellExamples) -> np.ndarray:
+    return np.stack([feature_of[int(c)] for c in rows.cells])
+
+
+def _stats_close(a: SufficientStats, b: SufficientStats) -> bool:
+    scale = max(1.0, float(np.abs(b.G).max(initial=0.0)), abs(b.yy))
+    return bool(
+        np.allclose(a.G, b.G, rtol=STATS_RTOL, atol=STATS_RTOL * scale)
+        and np.allclose(a.b, b.b, rtol=STATS_RTOL, atol=STATS_RTOL * scale)
+        and math.isclose(a.yy, b.yy, rel_tol=STATS_RTOL, abs_tol=STATS_RTOL * scale)
+        and math.isclose(a.n, b.n, rel_tol=STATS_RTOL, abs_tol=STATS_RTOL)
+    )

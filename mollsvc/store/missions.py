@@ -1,0 +1,338 @@
+"""The mission store: missions, their ledgers, applied batches and snapshots, in one database.
+
+A batch is applied in one transaction that locks its mission row (SQLite: BEGIN IMMEDIATE;
+PostgreSQL: SELECT … FOR UPDATE), so concurrent writers serialise per mission and a crash
+at any point leaves exactly the committed (acknowledged) batches applied. SQLite runs in
+WAL mode with synchronous=FULL: a commit is on disk before it is acknowledged.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field, replace
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+from sqlalchemy import Engine, create_engine, event, func, insert, select, update
+from sqlalchemy.dialects import postgresql, sqlite
+from sqlalchemy.engine import Connection
+
+from mollsvc.errors import MissionNotFound, SnapshotNotFound
+from mollsvc.learning import SufficientStats
+from mollsvc.ledger import CellExamples
+from mollsvc.store import schema
+
+IN_CHUNK = 500
+
+
+def now() -> str:
+    return datetime.now(UTC).isoformat(timespec="milliseconds")
+
+
+def pack_arrays(arrays: dict[str, np.ndarray]) -> bytes:
+    """Arrays as an npz blob (exact float64)."""
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+def unpack_arrays(blob: bytes) -> dict[str, np.ndarray]:
+    with np.load(io.BytesIO(blob), allow_pickle=False) as npz:
+        return {k: npz[k] for k in npz.files}
+
+
+@dataclass(frozen=True)
+class MissionRecord:
+    """A mission as stored. `params` holds the hyperparameters (JSON-able); offsets are the
+    alignment shift (east, north) in metres added to vehicle positions to find imagery."""
+
+    id: str
+    scene: str
+    featureset_id: str
+    params: dict
+    stats: SufficientStats
+    offset_x: float = 0.0
+    offset_y: float = 0.0
+    version: int = 0
+    n_batches: int = 0
+    n_samples: int = 0
+    created_at: str = field(default_factory=now)
+    updated_at: str = field(default_factory=now)
+
+    def evolve(self, **changes: object) -> MissionRecord:
+        return replace(self, **changes)
+
+
+def _record(row: object) -> MissionRecord:
+    return MissionRecord(
+        id=row.id,
+        scene=row.scene,
+        featureset_id=row.featureset_id,
+        params=json.loads(row.params),
+        stats=SufficientStats.from_arrays(unpack_arrays(row.stats)),
+        offset_x=row.offset_x,
+        offset_y=row.offset_y,
+        version=row.version,
+        n_batches=row.n_batches,
+        n_samples=row.n_samples,
+        created_at=row.created_at,
+        updated_at=row.updated_at,
+    )
+
+
+def _values(record: MissionRecord) -> dict:
+    return {
+        "id": record.id,
+        "scene": record.scene,
+        "featureset_id": record.featureset_id,
+        "params": json.dumps(record.params, sort_keys=True),
+        "stats": pack_arrays(record.stats.to_arrays()),
+        "offset_x": record.offset_x,
+        "offset_y": record.offset_y,
+        "version": record.version,
+        "n_batches": record.n_batches,
+        "n_samples": record.n_samples,
+        "created_at": record.created_at,
+        "updated_at": record.updated_at,
+    }
+
+
+class MissionTransaction:
+    """Reads and writes of one mission inside one locked transaction."""
+
+    def __init__(self, conn: Connection, record: MissionRecord) -> None:
+        self.conn = conn
+        self.record = record
+
+    def applied_batch(self, batch_id: str) -> dict | None:
+        """The stored result of `batch_id` if it was applied before, else None."""
+        row = self.conn.execute(
+            select(schema.batches.c.counts).where(
+                schema.batches.c.mission_id == self.record.id,
+                schema.batches.c.batch_id == batch_id,
+            )
+        ).first()
+        return json.loads(row.counts) if row else None
+
+    def ledger_rows(self, cells: np.ndarray) -> CellExamples:
+        """The ledger rows of `cells` that exist."""
+        t = schema.ledger.c
+        found = []
+        unique = np.unique(np.asarray(cells, np.int64))
+        for start in range(0, len(unique), IN_CHUNK):
+            chunk = [int(c) for c in unique[start : start + IN_CHUNK]]
+            found += self.conn.execute(
+                select(t.cell, t.bucket, t.sum_y, t.count).where(
+                    t.mission_id == self.record.id, t.cell.in_(chunk)
+                )
+            ).all()
+        return _examples(found)
+
+    def write_rows(self, rows: CellExamples) -> None:
+        """Insert or replace ledger rows."""
+        if not len(rows):
+            return
+        values = [
+            {
+                "mission_id": self.record.id,
+                "cell": int(c),
+                "bucket": int(b),
+                "sum_y": float(s),
+                "count": int(n),
+            }
+            for c, b, s, n in zip(rows.cells, rows.bucket, rows.sum_y, rows.count, strict=True)
+        ]
+        dialect = postgresql if self.conn.dialect.name == "postgresql" else sqlite
+        stmt = dialect.insert(schema.ledger)
+        stmt = stmt.on_conflict_do_update(
+            index_elements=["mission_id", "cell"],
+            set_={
+                "bucket": stmt.excluded.bucket,
+                "sum_y": stmt.excluded.sum_y,
+                "count": stmt.excluded.count,
+            },
+        )
+        self.conn.execute(stmt, values)
+
+    def all_rows(self) -> CellExamples:
+        """Every ledger row of the mission, by cell."""
+        return _all_rows(self.conn, self.record.id)
+
+    def record_batch(self, batch_id: str, version: int, counts: dict) -> None:
+        self.conn.execute(
+            insert(schema.batches).values(
+                mission_id=self.record.id,
+                batch_id=batch_id,
+                version=version,
+                counts=json.dumps(counts),
+                applied_at=now(),
+            )
+        )
+
+    def save(self, record: MissionRecord) -> None:
+        """Store the mission's new state (statistics, offset, version, …)."""
+        values = _values(record.evolve(updated_at=now()))
+        values.pop("id")
+        self.conn.execute(
+            update(schema.missions).where(schema.missions.c.id == record.id).values(**values)
+        )
+        self.record = record
+
+
+class MissionStore:
+    """Missions in a database given by an SQLAlchemy URL (sqlite:///… or postgresql://…)."""
+
+    def __init__(self, url: str) -> None:
+        self.url = url
+        self.engine = _engine(url)
+        schema.metadata.create_all(self.engine)
+
+    @classmethod
+    def for_data_dir(cls, data_dir: str | Path, url: str | None = None) -> MissionStore:
+        """The store at `url`, default SQLite `DATA_DIR/mollsvc.db`."""
+        if url is None:
+            Path(data_dir).mkdir(parents=True, exist_ok=True)
+            url = f"sqlite:///{Path(data_dir).resolve() / 'mollsvc.db'}"
+        return cls(url)
+
+    def create(self, record: MissionRecord) -> None:
+        with self.engine.begin() as conn:
+            conn.execute(insert(schema.missions).values(**_values(record)))
+
+    def get(self, mission_id: str) -> MissionRecord:
+        with self.engine.connect() as conn:
+            row = conn.execute(
+                select(schema.missions).where(schema.missions.c.id == mission_id)
+            ).first()
+        if row is None:
+            raise MissionNotFound(f"no mission {mission_id!r}")
+        return _record(row)
+
+    def ids(self) -> list[str]:
+        with self.engine.connect() as conn:
+            return list(
+                conn.execute(select(schema.missions.c.id).order_by(schema.missions.c.created_at))
+                .scalars()
+                .all()
+            )
+
+    @contextmanager
+    def transaction(self, mission_id: str) -> Iterator[MissionTransaction]:
+        """A transaction holding the mission's lock; commits when the block succeeds."""
+        with self.engine.connect().execution_options(write_lock=True) as conn, conn.begin():
+            query = select(schema.missions).where(schema.missions.c.id == mission_id)
+            if conn.dialect.name == "postgresql":
+                query = query.with_for_update()
+            row = conn.execute(query).first()
+            if row is None:
+                raise MissionNotFound(f"no mission {mission_id!r}")
+            yield MissionTransaction(conn, _record(row))
+
+    def all_rows(self, mission_id: str) -> CellExamples:
+        """Every ledger row of a mission, by cell."""
+        with self.engine.connect() as conn:
+            return _all_rows(conn, mission_id)
+
+    def batch_ids(self, mission_id: str) -> set[str]:
+        with self.engine.connect() as conn:
+            return set(
+                conn.execute(
+                    select(schema.batches.c.batch_id).where(
+                        schema.batches.c.mission_id == mission_id
+                    )
+                ).scalars()
+            )
+
+    def count_rows(self, mission_id: str) -> int:
+        with self.engine.connect() as conn:
+            return int(
+                conn.execute(
+                    select(func.count())
+                    .select_from(schema.ledger)
+                    .where(schema.ledger.c.mission_id == mission_id)
+                ).scalar_one()
+            )
+
+    def save_snapshot(
+        self, snapshot_id: str, mission_id: str, version: int, featureset_id: str, model: dict
+    ) -> None:
+        with self.engine.begin() as conn:
+            conn.execute(
+                insert(schema.snapshots).values(
+                    id=snapshot_id,
+                    mission_id=mission_id,
+                    version=version,
+                    featureset_id=featureset_id,
+                    model=pack_arrays(model),
+                    created_at=now(),
+                )
+            )
+
+    def snapshot(self, snapshot_id: str) -> tuple[dict, dict[str, np.ndarray]]:
+        """(metadata, model arrays) of a snapshot."""
+        with self.engine.connect() as conn:
+            row = conn.execute(
+                select(schema.snapshots).where(schema.snapshots.c.id == snapshot_id)
+            ).first()
+        if row is None:
+            raise SnapshotNotFound(f"no snapshot {snapshot_id!r}")
+        meta = {
+            "id": row.id,
+            "mission_id": row.mission_id,
+            "version": row.version,
+            "featureset_id": row.featureset_id,
+            "created_at": row.created_at,
+        }
+        return meta, unpack_arrays(row.model)
+
+
+def _examples(rows: list) -> CellExamples:
+    if not rows:
+        return CellExamples.empty()
+    cols = list(zip(*rows, strict=True))
+    return CellExamples(
+        np.array(cols[0], np.int64),
+        np.array(cols[1], np.int64),
+        np.array(cols[2], np.float64),
+        np.array(cols[3], np.int64),
+    )
+
+
+def _all_rows(conn: Connection, mission_id: str) -> CellExamples:
+    t = schema.ledger.c
+    return _examples(
+        conn.execute(
+            select(t.cell, t.bucket, t.sum_y, t.count)
+            .where(t.mission_id == mission_id)
+            .order_by(t.cell)
+        ).all()
+    )
+
+
+def _engine(url: str) -> Engine:
+    if url.startswith("sqlite"):
+        engine = create_engine(url, connect_args={"timeout": 60})
+
+        @event.listens_for(engine, "connect")
+        def _on_connect(dbapi_conn: object, record: object) -> None:
+            dbapi_conn.isolation_level = None  # let BEGIN below start transactions
+            cur = dbapi_conn.cursor()
+            cur.execute("PRAGMA journal_mode=WAL")
+            cur.execute("PRAGMA synchronous=FULL")
+            cur.execute("PRAGMA foreign_keys=ON")
+            cur.close()
+
+        @event.listens_for(engine, "begin")
+        def _on_begin(conn: Connection) -> None:
+            # writers take the lock up front (no deadlocking upgrade); readers defer
+            immediate = conn.get_execution_options().get("write_lock", False)
+            conn.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
+
+        return engine
+    if url.startswith("postgresql://"):
+        url = "postgresql+psycopg://" + url.removeprefix("postgresql://")
+    return create_engine(url, pool_pre_ping=True)

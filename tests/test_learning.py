@@ -1,0 +1,400 @@
+"""Scoped Bayesian linear regression, its evidence and ARD, against independent references.
+
+References: scikit-learn's BayesianRidge and ARDRegression, dense inverses and the n×n
+multivariate normal, and the chain rule of probability. Hyperparameters are deliberately
+not the defaults.
+"""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pytest
+import scipy.stats
+from sklearn.linear_model import ARDRegression, BayesianRidge
+
+from mollsvc.learning import (
+    BayesianLinearModel,
+    EvidenceProfile,
+    SufficientStats,
+    ard,
+    fuse,
+    log_evidence,
+)
+
+
+def make_data(
+    n: int, k: int, seed: int, noise: float = 0.35
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Overhead-like features in [-1, 1] (constant first, some correlated) and ln-cost labels."""
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(-1.0, 1.0, (n, k))
+    X[:, 0] = 1.0
+    if k > 3:
+        X[:, 3] = np.clip(0.7 * X[:, 2] + 0.3 * X[:, 3], -1.0, 1.0)
+    beta = rng.normal(0.0, 0.8, k)
+    beta[0] = 4.0  # ln cost around ln(55)
+    y = X @ beta + noise * rng.standard_normal(n)
+    return X, y, beta
+
+
+def rel(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.linalg.norm(np.asarray(a) - b) / np.linalg.norm(b))
+
+
+def dense_posterior(X, y, w, alpha, s2):
+    lam = np.diag(np.broadcast_to(alpha, X.shape[1])) + (X.T * w) @ X / s2
+    V = np.linalg.inv(lam)
+    return V @ (X.T @ (w * y)) / s2, V
+
+
+# --- posterior -------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("weighted", [False, True])
+def test_posterior_equals_sklearn_bayesian_ridge_given_its_fitted_precisions(weighted):
+    X, y, _ = make_data(300, 7, seed=3)
+    w = np.random.default_rng(4).uniform(0.2, 3.0, 300) if weighted else None
+    ref = BayesianRidge(fit_intercept=False, lambda_1=1e-3, alpha_2=1e-2).fit(X, y, w)
+    sigma_g = 0.15
+    sigma_l = np.sqrt(1.0 / ref.alpha_ - sigma_g**2)
+    model = BayesianLinearModel(7, alpha=ref.lambda_, sigma_l=sigma_l, sigma_g=sigma_g)
+    model.learn(X, y, w)
+    np.testing.assert_allclose(model.posterior().mean, ref.coef_, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(model.covariance(), ref.sigma_, rtol=1e-9, atol=1e-15)
+
+
+def test_posterior_equals_dense_inverse_with_per_feature_prior_and_weights():
+    X, y, _ = make_data(250, 6, seed=5)
+    w = np.random.default_rng(6).uniform(0.0, 2.0, 250)
+    alpha = np.array([0.01, 2.0, 0.5, 7.0, 0.3, 40.0])
+    model = BayesianLinearModel(6, alpha=alpha, sigma_l=0.3, sigma_g=0.2).learn(X, y, w)
+    mean, V = dense_posterior(X, y, w, alpha, 0.3**2 + 0.2**2)
+    post = model.posterior()
+    np.testing.assert_allclose(post.mean, mean, rtol=1e-10)
+    np.testing.assert_allclose(model.covariance(), V, rtol=1e-10, atol=1e-16)
+    np.testing.assert_allclose(post.chol @ post.chol.T, np.linalg.inv(V), rtol=1e-10)
+
+
+def test_learning_in_float32_equals_learning_the_same_values_in_float64():
+    X, y, _ = make_data(500, 5, seed=8)
+    X32 = X.astype(np.float32)
+    a = SufficientStats.zeros(5).learn(X32, y)
+    b = SufficientStats.zeros(5).learn(X32.astype(np.float64), y)
+    np.testing.assert_array_equal(a.G, b.G)
+    np.testing.assert_array_equal(a.b, b.b)
+
+
+def test_posterior_cache_follows_learning_hyperparameters_and_direct_stat_changes():
+    X, y, _ = make_data(100, 4, seed=9)
+    model = BayesianLinearModel(4, alpha=0.5, sigma_l=0.4, sigma_g=0.1).learn(X[:50], y[:50])
+    first = model.posterior().mean
+    assert model.posterior() is model.posterior()
+    model.learn(X[50:], y[50:])
+    second = model.posterior().mean
+    assert not np.allclose(first, second)
+    model.sigma_l = 2.0
+    third = model.posterior().mean
+    assert not np.allclose(second, third)
+    model.alpha = np.array([0.5, 50.0, 0.5, 0.5])
+    fourth = model.posterior().mean
+    assert not np.allclose(third, fourth)
+    model.stats.unlearn(X[50:], y[50:])
+    np.testing.assert_allclose(
+        model.posterior().mean,
+        dense_posterior(X[:50], y[:50], np.ones(50), model.alpha, model.noise_var)[0],
+        rtol=1e-10,
+    )
+
+
+# --- reversible learning --------------------------------------------------------------
+
+
+@pytest.mark.parametrize("fraction", [0.1, 0.5, 0.9])
+def test_unlearning_a_random_subset_equals_never_learning_it(fraction):
+    n, k = 4000, 12
+    X, y, _ = make_data(n, k, seed=11)
+    rng = np.random.default_rng(12)
+    w = rng.uniform(0.5, 2.0, n)
+    gone = rng.permutation(n)[: int(fraction * n)]
+    kept = np.setdiff1d(np.arange(n), gone)
+
+    model = BayesianLinearModel(k, alpha=0.2, sigma_l=0.3, sigma_g=0.25).learn(X, y, w)
+    for part in np.array_split(gone, 7):  # unlearned in a different batching than learned
+        model.unlearn(X[part], y[part], w[part])
+    fresh = BayesianLinearModel(k, alpha=0.2, sigma_l=0.3, sigma_g=0.25)
+    fresh.learn(X[kept], y[kept], w[kept])
+
+    for name in ("G", "b", "yy", "n", "sy"):
+        assert rel(getattr(model.stats, name), getattr(fresh.stats, name)) <= 1e-9
+    assert rel(model.posterior().mean, fresh.posterior().mean) <= 1e-9
+    assert rel(model.covariance(), fresh.covariance()) <= 1e-9
+
+
+def test_unlearning_everything_one_by_one_in_another_order_restores_the_prior():
+    n, k = 300, 6
+    X, y, _ = make_data(n, k, seed=13)
+    X *= 1000.0  # large terms: plain float64 accumulation would leave ~1e-10 residue here
+    alpha = np.linspace(0.5, 3.0, k)
+    model = BayesianLinearModel(k, alpha=alpha, sigma_l=0.2, sigma_g=0.1)
+    for i in range(n):
+        model.learn(X[i], y[i])
+    peak = np.abs(model.stats.G).max()
+    for i in np.random.default_rng(14).permutation(n):
+        model.unlearn(X[i], y[i])
+    assert np.abs(model.stats.G).max() <= 1e-28 * peak
+    assert model.stats.n == 0.0
+    np.testing.assert_allclose(model.posterior().mean, 0.0, atol=1e-20)
+    np.testing.assert_allclose(model.covariance(), np.diag(1.0 / alpha), rtol=1e-14)
+
+
+def test_adding_statistics_equals_learning_both_data_sets():
+    X, y, _ = make_data(600, 5, seed=15)
+    a = SufficientStats.zeros(5).learn(X[:200], y[:200])
+    b = SufficientStats.zeros(5).learn(X[200:], y[200:], np.full(400, 0.5))
+    both = (
+        SufficientStats.zeros(5).learn(X[:200], y[:200]).learn(X[200:], y[200:], np.full(400, 0.5))
+    )
+    total = a + b
+    np.testing.assert_allclose(total.G, both.G, rtol=1e-14)
+    np.testing.assert_allclose(total.b, both.b, rtol=1e-14)
+    assert total.n == pytest.approx(400.0, rel=1e-15)
+    assert a.n == 200.0  # operands are not modified
+
+
+def test_unlearning_examples_never_learned_is_reported():
+    X, y, _ = make_data(20, 3, seed=16)
+    model = BayesianLinearModel(3, alpha=1e-6, sigma_l=0.1, sigma_g=0.1).learn(X[:2], y[:2])
+    model.unlearn(X[2:12], y[2:12])
+    with pytest.raises(ValueError, match="not positive definite"):
+        model.posterior()
+
+
+@pytest.mark.parametrize(
+    ("X", "y", "w"),
+    [
+        (np.full((3, 4), np.nan), np.zeros(3), None),
+        (np.zeros((3, 4)), np.zeros(2), None),
+        (np.zeros((3, 5)), np.zeros(3), None),
+        (np.zeros((3, 4)), np.zeros(3), np.array([1.0, -1.0, 1.0])),
+    ],
+)
+def test_learn_rejects_malformed_examples(X, y, w):
+    stats = SufficientStats.zeros(4)
+    with pytest.raises(ValueError):
+        stats.learn(X, y, w)
+    assert stats.n == 0.0
+
+
+# --- evidence --------------------------------------------------------------------------
+
+
+def test_closed_form_evidence_equals_the_n_by_n_multivariate_normal():
+    n, k = 80, 5
+    X, y, _ = make_data(n, k, seed=21)
+    alpha = np.array([0.05, 1.5, 4.0, 0.7, 12.0])
+    model = BayesianLinearModel(k, alpha=alpha, sigma_l=0.45, sigma_g=0.2).learn(X, y)
+    cov = model.noise_var * np.eye(n) + X @ np.diag(1.0 / alpha) @ X.T
+    expected = scipy.stats.multivariate_normal(np.zeros(n), cov).logpdf(y)
+    assert model.log_evidence() == pytest.approx(expected, rel=1e-11)
+
+
+def test_evidence_equals_the_chain_rule_sum_of_predictive_densities_in_any_order():
+    n, k = 120, 4
+    X, y, _ = make_data(n, k, seed=22)
+    hyper = {"alpha": np.array([0.1, 3.0, 0.6, 2.0]), "sigma_l": 0.3, "sigma_g": 0.4}
+    closed = BayesianLinearModel(k, **hyper).learn(X, y).log_evidence()
+    for order in (np.arange(n), np.random.default_rng(23).permutation(n)):
+        model = BayesianLinearModel(k, **hyper)
+        total = 0.0
+        for i in order:
+            mu, sigma_p = model.predict(X[i : i + 1])
+            label_sd = np.sqrt(sigma_p[0] ** 2 + hyper["sigma_g"] ** 2)
+            total += scipy.stats.norm(mu[0], label_sd).logpdf(y[i])
+            model.learn(X[i], y[i])
+        assert total == pytest.approx(closed, rel=1e-10)
+
+
+def test_integer_weights_count_as_copies_in_the_evidence():
+    X, y, _ = make_data(30, 3, seed=24)
+    copies = np.random.default_rng(25).integers(1, 4, 30)
+    hyper = {"alpha": 0.8, "sigma_l": 0.25, "sigma_g": 0.3}
+    weighted = BayesianLinearModel(3, **hyper).learn(X, y, copies.astype(float))
+    Xd, yd = np.repeat(X, copies, axis=0), np.repeat(y, copies)
+    cov = weighted.noise_var * np.eye(yd.size) + Xd @ Xd.T / 0.8
+    expected = scipy.stats.multivariate_normal(np.zeros(yd.size), cov).logpdf(yd)
+    assert weighted.log_evidence() == pytest.approx(expected, rel=1e-11)
+
+
+def test_batched_log_evidence_equals_one_at_a_time_and_the_noise_profile():
+    X, y, _ = make_data(400, 5, seed=26)
+    alpha = np.array([0.1, 1.0, 2.0, 3.0, 4.0])
+    parts = [SufficientStats.zeros(5).learn(X[i::3], y[i::3]) for i in range(3)]
+    G = np.stack([p.G for p in parts])
+    b = np.stack([p.b for p in parts])
+    yy = np.array([p.yy for p in parts])
+    n = np.array([p.n for p in parts])
+    batched = log_evidence(G, b, yy, n, alpha, 0.2)
+    for i, p in enumerate(parts):
+        model = BayesianLinearModel(5, alpha=alpha, sigma_l=np.sqrt(0.2), sigma_g=0.0, stats=p)
+        assert batched[i] == pytest.approx(model.log_evidence(), rel=1e-12)
+        assert EvidenceProfile(p.G, p.b, p.yy, p.n, alpha)(0.2) == pytest.approx(
+            batched[i], rel=1e-10
+        )
+
+
+def test_ml2_recovers_a_known_model_noise():
+    n, k = 20000, 6
+    rng = np.random.default_rng(31)
+    X = np.column_stack([np.ones(n), rng.uniform(-1, 1, (n, k - 1))])
+    sigma_l, sigma_g = 0.4, 0.2
+    y = X @ rng.normal(0, 1, k) + rng.normal(0, sigma_l, n) + rng.normal(0, sigma_g, n)
+    model = BayesianLinearModel(k, alpha=0.3, sigma_l=2.0, sigma_g=sigma_g).learn(X, y)
+    found = model.ml2_sigma_l()
+    # sd of the estimate is about s²·sqrt(2/n)/(2σ_l) ≈ 0.0025
+    assert found == pytest.approx(sigma_l, abs=0.015)
+    assert model.sigma_l == found
+    best = model.log_evidence()
+    for factor in (0.999, 1.001):  # a maximum, not just the best grid point
+        model.sigma_l = found * factor
+        assert model.log_evidence() < best
+
+
+def test_ml2_over_candidates_picks_the_best_evidence_with_a_per_feature_prior():
+    X, y, _ = make_data(300, 5, seed=32, noise=0.6)
+    alpha = np.array([0.01, 0.5, 5.0, 2.0, 30.0])
+    model = BayesianLinearModel(5, alpha=alpha, sigma_l=0.1, sigma_g=0.3).learn(X, y)
+    candidates = np.array([0.05, 0.2, 0.4, 0.5, 0.6, 0.8, 1.5])
+    by_cholesky = []
+    for c in candidates:
+        model.sigma_l = c
+        by_cholesky.append(model.log_evidence())
+    assert model.ml2_sigma_l(candidates) == candidates[int(np.argmax(by_cholesky))]
+    profile = EvidenceProfile(model.stats.G, model.stats.b, model.stats.yy, model.stats.n, alpha)
+    np.testing.assert_allclose(profile(candidates**2 + 0.09), by_cholesky, rtol=1e-10)
+
+
+# --- ARD -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("n", "k", "seed"), [(800, 15, 41), (3000, 33, 42)])
+def test_ard_on_sufficient_statistics_equals_sklearn_ard_regression(n, k, seed):
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(-1, 1, (n, k))
+    X[:, 0] = 1.0
+    X[:, 1:4] += 0.5 * X[:, 4:5]  # correlated features
+    beta = np.zeros(k)
+    relevant = rng.choice(np.arange(1, k), k // 3, replace=False)
+    beta[0] = 3.5
+    beta[relevant] = rng.choice([-1, 1], relevant.size) * rng.uniform(0.2, 1.2, relevant.size)
+    y = X @ beta + 0.4 * rng.standard_normal(n)
+
+    ref = ARDRegression(fit_intercept=False).fit(X, y)
+    ours = ard(SufficientStats.zeros(k).learn(X, y))
+
+    np.testing.assert_array_equal(ours.keep, ref.coef_ != 0)
+    np.testing.assert_allclose(ours.coef, ref.coef_, rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(ours.alpha, ref.lambda_, rtol=1e-6)
+    np.testing.assert_allclose(ours.covariance, ref.sigma_, rtol=1e-7, atol=1e-14)
+    assert ours.noise_var == pytest.approx(1.0 / ref.alpha_, rel=1e-9)
+    assert ours.n_iter == ref.n_iter_
+    assert set(relevant) <= set(ours.indices)
+
+
+def test_ard_with_fixed_noise_keeps_it_and_its_coefficients_are_the_model_posterior():
+    X, _, beta = make_data(20000, 10, seed=43)
+    y = X[:, :6] @ beta[:6] + np.random.default_rng(44).normal(0, 0.45, 20000)
+    stats = SufficientStats.zeros(10).learn(X, y)
+    result = ard(stats, noise_var=0.2, update_noise=False, tol=1e-9)
+    assert result.noise_var == 0.2
+    assert not result.keep.all()
+    kept = result.indices
+    model = BayesianLinearModel(
+        kept.size, alpha=result.alpha[kept], sigma_l=np.sqrt(0.2), sigma_g=0
+    )
+    model.learn(X[:, kept], y)
+    np.testing.assert_allclose(result.coef[kept], model.posterior().mean, rtol=1e-12)
+    np.testing.assert_allclose(result.covariance, model.covariance(), rtol=1e-12)
+
+
+# --- prediction and fusion -------------------------------------------------------------
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_predicted_sigma_equals_the_dense_formula(dtype):
+    X, y, _ = make_data(500, 8, seed=51)
+    model = BayesianLinearModel(8, alpha=np.geomspace(0.1, 10, 8), sigma_l=0.35, sigma_g=0.2)
+    model.learn(X[:40], y[:40])  # few examples: the x'Vx term matters
+    Q = np.random.default_rng(52).uniform(-1.5, 1.5, (1003, 8))
+    Q[:, 0] = 1.0
+    V = np.linalg.inv(np.diag(model.prior_precision()) + X[:40].T @ X[:40] / model.noise_var)
+    beta = V @ X[:40].T @ y[:40] / model.noise_var
+    mu, sd = model.predict(Q.astype(dtype), chunk_rows=97)
+    assert mu.dtype == dtype and sd.dtype == dtype
+    tol = 1e-12 if dtype == np.float64 else 2e-6
+    np.testing.assert_allclose(mu, Q @ beta, rtol=tol, atol=tol * 10)
+    np.testing.assert_allclose(sd, np.sqrt(0.35**2 + np.einsum("ij,jk,ik->i", Q, V, Q)), rtol=tol)
+
+
+def test_predict_keeps_raster_shape_and_mean_only_matches():
+    X, y, _ = make_data(200, 4, seed=53)
+    model = BayesianLinearModel(4, alpha=0.4, sigma_l=0.3, sigma_g=0.3).learn(X, y)
+    raster = np.random.default_rng(54).uniform(-1, 1, (13, 17, 4)).astype(np.float32)
+    mu, sd = model.predict(raster, chunk_rows=50)
+    assert mu.shape == sd.shape == (13, 17)
+    flat_mu, flat_sd = model.predict(raster.reshape(-1, 4))
+    np.testing.assert_allclose(mu.ravel(), flat_mu, rtol=1e-6)
+    np.testing.assert_allclose(sd.ravel(), flat_sd, rtol=1e-6)
+    np.testing.assert_allclose(model.predict(raster, return_std=False), mu, rtol=1e-5, atol=1e-6)
+
+
+def test_fuse_is_the_normalised_product_of_the_two_gaussians():
+    rng = np.random.default_rng(55)
+    mu, var_p = rng.normal(4, 1, 6), rng.uniform(0.05, 2, 6)
+    y_d, var_d = rng.normal(4, 1, 6), rng.uniform(0.05, 2, 6)
+    mu_f, var_f = fuse(mu, var_p, y_d, var_d)
+    # log N(x|mu,var_p) + log N(x|y_d,var_d) - log N(x|mu_f,var_f) must not depend on x.
+    grid = np.linspace(0, 8, 9)[:, None]
+    gap = (
+        scipy.stats.norm.logpdf(grid, mu, np.sqrt(var_p))
+        + scipy.stats.norm.logpdf(grid, y_d, np.sqrt(var_d))
+        - scipy.stats.norm.logpdf(grid, mu_f, np.sqrt(var_f))
+    )
+    np.testing.assert_allclose(gap - gap[0], 0.0, atol=1e-11)
+    assert np.all(var_f < np.minimum(var_p, var_d))
+
+
+def test_fuse_without_a_direct_estimate_passes_the_prediction_through():
+    mu_f, var_f = fuse([4.0, 5.0], [0.3, 0.2], [np.nan, 3.0], [np.inf, 0.2])
+    np.testing.assert_allclose(mu_f, [4.0, 4.0])
+    np.testing.assert_allclose(var_f, [0.3, 0.1])
+
+
+# --- serialisation ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("alpha", [0.7, np.array([0.1, 0.2, 5.0, 1.0])])
+def test_model_serialisation_round_trips_exactly_through_npz(alpha):
+    X, y, _ = make_data(300, 4, seed=61)
+    model = BayesianLinearModel(4, alpha=alpha, sigma_l=0.33, sigma_g=0.17)
+    model.learn(X, y).unlearn(X[::3], y[::3])
+    buf = io.BytesIO()
+    np.savez(buf, **model.to_arrays())
+    buf.seek(0)
+    with np.load(buf) as arrays:
+        back = BayesianLinearModel.from_arrays(dict(arrays))
+    for name in ("G", "b", "compensation"):
+        np.testing.assert_array_equal(getattr(back.stats, name), getattr(model.stats, name))
+    assert (back.stats.yy, back.stats.n, back.stats.sy) == (
+        model.stats.yy,
+        model.stats.n,
+        model.stats.sy,
+    )
+    assert (back.sigma_l, back.sigma_g) == (0.33, 0.17)
+    np.testing.assert_array_equal(back.prior_precision(), model.prior_precision())
+    np.testing.assert_array_equal(back.predict(X[:50])[1], model.predict(X[:50])[1])
+    # the low-order parts survive too: the same further updates give the same bits
+    back.unlearn(X, y).learn(X[::3], y[::3])
+    model.unlearn(X, y).learn(X[::3], y[::3])
+    np.testing.assert_array_equal(back.stats.G, model.stats.G)
