@@ -20,9 +20,13 @@ from tqdm import tqdm
 from mollsvc.cli_missions import add_mission_commands
 from mollsvc.errors import MollsvcError
 from mollsvc.features import FeatureParams
-from mollsvc.sample import sample_scene
 from mollsvc.service.previews import write_previews
-from mollsvc.service.scenes import FeatureSetRegistry, ingest, scene_summary
+from mollsvc.service.scenes import (
+    FeatureSetRegistry,
+    ingest,
+    register_sample_scene,
+    scene_summary,
+)
 from tiles.cache import DEFAULT_CACHE_BYTES, BlockCache
 from tiles.errors import TilesError
 from tiles.ingest import AssignedGeoref, InputRaster
@@ -162,24 +166,14 @@ def _print_summary(summary: dict, as_json: bool) -> None:
 def _cmd_sample(args: argparse.Namespace) -> int:
     """Ingest the bundled sample scene (once), write feature previews, print the summary."""
     store = _store(args)
-    sample = sample_scene()
-    if not store.exists(sample.name):
-        update, close = _progress_bar(f"ingest {sample.name}")
-        try:
-            ingest(
-                store,
-                sample.name,
-                [InputRaster("image", sample.image)],
-                assigned=AssignedGeoref(
-                    CRS.from_user_input(sample.crs), sample.pixel_size_m, sample.origin
-                ),
-                progress=update,
-            )
-        finally:
-            close()
-    folder = Path(args.data_dir) / "previews" / sample.name
-    previews = write_previews(store.open(sample.name), folder)
-    summary = scene_summary(store, sample.name)
+    update, close = _progress_bar("ingest sample scene")
+    try:
+        name = register_sample_scene(store, update)
+    finally:
+        close()
+    folder = Path(args.data_dir) / "previews" / name
+    previews = write_previews(store.open(name), folder)
+    summary = scene_summary(store, name)
     summary["previews"] = {"folder": str(folder), "files": [p.name for p in previews]}
     _print_summary(summary, args.json)
     if not args.json:
@@ -212,7 +206,11 @@ def _common() -> argparse.ArgumentParser:
     return common
 
 
-def build_parser() -> argparse.ArgumentParser:
+AddCommands = Callable[[argparse._SubParsersAction, argparse.ArgumentParser], None]
+
+
+def build_parser(extra: Sequence[AddCommands] = ()) -> argparse.ArgumentParser:
+    """The parser; `extra` adds commands from outer layers (serve, worker: see api.cli)."""
     common = _common()
     parser = argparse.ArgumentParser(prog="mollsvc", description=__doc__, parents=[common])
     commands = parser.add_subparsers(dest="command", required=True)
@@ -271,11 +269,14 @@ def build_parser() -> argparse.ArgumentParser:
         "sample", parents=[common], help="ingest the bundled sample scene and write previews"
     )
     p.set_defaults(func=_cmd_sample)
+    for add in extra:
+        add(commands, common)
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+def main(argv: Sequence[str] | None = None, extra: Sequence[AddCommands] = ()) -> int:
+    """Run one command; exit status 2 with a one-line message on bad input."""
+    parser = build_parser(extra)
     args = parser.parse_args(argv)
     defaults = {
         "data_dir": os.environ.get("MOLLSVC_DATA_DIR", "mollsvc-data"),

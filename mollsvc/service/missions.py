@@ -95,17 +95,24 @@ class SampleBatch:
     cost: np.ndarray
     range_m: np.ndarray
     crs: str | None = None
+    vehicle: tuple[float, float] | None = None
 
     @classmethod
-    def from_rows(cls, batch_id: str, rows: object, crs: str | None = None) -> SampleBatch:
-        """From rows [[x, y, cost, range_m], …]."""
+    def from_rows(
+        cls,
+        batch_id: str,
+        rows: object,
+        crs: str | None = None,
+        vehicle: tuple[float, float] | None = None,
+    ) -> SampleBatch:
+        """From rows [[x, y, cost, range_m], …]; `vehicle` (x, y) in the same CRS."""
         try:
             arr = np.asarray(rows, np.float64).reshape(-1, 4)
         except (ValueError, TypeError):
             raise InvalidSamples(
                 "samples must be rows of 4 numbers [x, y, cost, range_m]"
             ) from None
-        return cls(batch_id, arr[:, 0], arr[:, 1], arr[:, 2], arr[:, 3], crs)
+        return cls(batch_id, arr[:, 0], arr[:, 1], arr[:, 2], arr[:, 3], crs, vehicle)
 
 
 @dataclass
@@ -289,6 +296,15 @@ class MissionService:
         )
         rows, cols = grid.xy_to_rowcol(x, y)
         inside = grid.contains(rows, cols) & finite
+        vehicle = None
+        if batch.vehicle is not None and all(map(math.isfinite, batch.vehicle)):
+            vx, vy = transform_xy(
+                np.array([batch.vehicle[0]]),
+                np.array([batch.vehicle[1]]),
+                batch.crs or grid.crs,
+                grid.crs,
+            )
+            vehicle = (float(vx[0]), float(vy[0]))
         in_range = batch.range_m <= policy.max_range_m
         usable = finite & good_cost & inside & in_range
         cells = rows[usable] * grid.width + cols[usable]
@@ -340,7 +356,7 @@ class MissionService:
                 model_version=version,
                 n_examples=round(stats.n),
             )
-            txn.record_batch(batch.batch_id, version, result.to_dict())
+            txn.record_batch(batch.batch_id, version, result.to_dict(), vehicle)
             txn.save(
                 record.evolve(
                     stats=stats,
@@ -386,6 +402,54 @@ class MissionService:
             self.hyper(record).confidence_sigma,
             record.version,
         )
+
+    # --- what the vehicle did (GeoJSON, lon/lat WGS84 per RFC 7946) -----------------------
+
+    def track_geojson(self, mission_id: str) -> dict:
+        """The vehicle track (positions sent with the batches) as a LineString Feature."""
+        record = self.mission(mission_id)
+        grid = self.scenes.open(record.scene).grid
+        points = self.missions.track(mission_id)
+        coords: list = []
+        if points:
+            xs, ys = np.array(points).T
+            lon, lat = transform_xy(xs, ys, grid.crs, "EPSG:4326")
+            coords = np.round(np.stack([lon, lat], axis=1), 7).tolist()
+        geometry = {"type": "LineString", "coordinates": coords} if len(coords) > 1 else None
+        return {
+            "type": "Feature",
+            "geometry": geometry,
+            "properties": {"mission": mission_id, "points": len(coords)},
+        }
+
+    def examples_geojson(self, mission_id: str, max_points: int = 5000) -> dict:
+        """Training examples (cell centres, ln cost and cost) as a FeatureCollection of
+        Points; an even subsample when there are more than `max_points`."""
+        record = self.mission(mission_id)
+        grid = self.scenes.open(record.scene).grid
+        rows = self.missions.all_rows(mission_id)
+        take = np.arange(len(rows))
+        if len(rows) > max_points:
+            take = np.linspace(0, len(rows) - 1, max_points).astype(np.int64)
+        r, c = np.divmod(rows.cells[take], grid.width)
+        lon, lat = transform_xy(*grid.rowcol_to_xy(r, c), grid.crs, "EPSG:4326")
+        y = rows.y[take]
+        features = [
+            {
+                "type": "Feature",
+                "geometry": {"type": "Point", "coordinates": [round(a, 7), round(b, 7)]},
+                "properties": {
+                    "log_cost": round(float(v), 4),
+                    "cost": round(float(from_log_cost(v)), 1),
+                },
+            }
+            for a, b, v in zip(lon.tolist(), lat.tolist(), y, strict=True)
+        ]
+        return {
+            "type": "FeatureCollection",
+            "features": features,
+            "properties": {"total": len(rows)},
+        }
 
     # --- stats, ARD, snapshots --------------------------------------------------------------
 

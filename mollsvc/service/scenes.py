@@ -14,6 +14,7 @@ from rasterio.crs import CRS
 from rasterio.enums import Resampling
 
 from mollsvc.features import FeatureParams, FeatureSet
+from mollsvc.sample import sample_scene
 from mollsvc.service.features import compute_features, feature_layer_name, fit_feature_set
 from tiles.errors import InvalidInput
 from tiles.ingest import AssignedGeoref, InputRaster, ingest_scene
@@ -143,3 +144,19 @@ def scene_summary(store: SceneStore, name: str) -> dict:
             "max_bytes": cache.max_bytes,
         },
     }
+
+
+def register_sample_scene(store: SceneStore, progress: Progress = _no_progress) -> str:
+    """Ingest the bundled sample scene into `store` unless it is there; returns its name."""
+    sample = sample_scene()
+    if not store.exists(sample.name):
+        ingest(
+            store,
+            sample.name,
+            [InputRaster("image", sample.image)],
+            assigned=AssignedGeoref(
+                CRS.from_user_input(sample.crs), sample.pixel_size_m, sample.origin
+            ),
+            progress=progress,
+        )
+    return sample.name

@@ -17,8 +17,18 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
-from sqlalchemy import Engine, create_engine, event, func, insert, select, update
-from sqlalchemy.dialects import postgresql, sqlite
+from sqlalchemy import (
+    Engine,
+    Row,
+    Table,
+    create_engine,
+    event,
+    func,
+    insert,
+    inspect,
+    select,
+    update,
+)
 from sqlalchemy.engine import Connection
 
 from mollsvc.errors import MissionNotFound, SnapshotNotFound
@@ -119,50 +129,66 @@ class MissionTransaction:
         return json.loads(row.counts) if row else None
 
     def ledger_rows(self, cells: np.ndarray) -> CellExamples:
-        """The ledger rows of `cells` that exist."""
-        t = schema.ledger.c
-        found = []
-        unique = np.unique(np.asarray(cells, np.int64))
-        for start in range(0, len(unique), IN_CHUNK):
-            chunk = [int(c) for c in unique[start : start + IN_CHUNK]]
-            found += self.conn.execute(
-                select(t.cell, t.bucket, t.sum_y, t.count).where(
-                    t.mission_id == self.record.id, t.cell.in_(chunk)
-                )
-            ).all()
-        return _examples(found)
+        """The ledger rows of `cells` that exist (one statement, driver-level for speed)."""
+        unique = np.unique(np.asarray(cells, np.int64)).tolist()
+        if not unique:
+            return CellExamples.empty()
+        if self.conn.dialect.name == "postgresql":
+            sql = (
+                "SELECT cell, bucket, sum_y, count FROM ledger "
+                "WHERE mission_id = %s AND cell = ANY(%s)"
+            )
+            params: tuple = (self.record.id, unique)
+        else:
+            sql = (
+                "SELECT cell, bucket, sum_y, count FROM ledger "
+                "WHERE mission_id = ? AND cell IN (SELECT value FROM json_each(?))"
+            )
+            params = (self.record.id, json.dumps(unique))
+        return _examples(self.conn.exec_driver_sql(sql, params).all())
 
     def write_rows(self, rows: CellExamples) -> None:
-        """Insert or replace ledger rows."""
+        """Insert or replace ledger rows (one statement)."""
         if not len(rows):
             return
-        values = [
-            {
-                "mission_id": self.record.id,
-                "cell": int(c),
-                "bucket": int(b),
-                "sum_y": float(s),
-                "count": int(n),
-            }
-            for c, b, s, n in zip(rows.cells, rows.bucket, rows.sum_y, rows.count, strict=True)
-        ]
-        dialect = postgresql if self.conn.dialect.name == "postgresql" else sqlite
-        stmt = dialect.insert(schema.ledger)
-        stmt = stmt.on_conflict_do_update(
-            index_elements=["mission_id", "cell"],
-            set_={
-                "bucket": stmt.excluded.bucket,
-                "sum_y": stmt.excluded.sum_y,
-                "count": stmt.excluded.count,
-            },
+        upsert = (
+            " ON CONFLICT (mission_id, cell) DO UPDATE SET bucket = excluded.bucket, "
+            "sum_y = excluded.sum_y, count = excluded.count"
         )
-        self.conn.execute(stmt, values)
+        columns = (
+            rows.cells.tolist(),
+            rows.bucket.tolist(),
+            rows.sum_y.tolist(),
+            rows.count.tolist(),
+        )
+        if self.conn.dialect.name == "postgresql":
+            sql = (
+                "INSERT INTO ledger (mission_id, cell, bucket, sum_y, count) "
+                "SELECT %s, * FROM unnest(%s::bigint[], %s::bigint[], %s::float8[], %s::bigint[])"
+            )
+            self.conn.exec_driver_sql(sql + upsert, (self.record.id, *columns))
+        else:
+            sql = (
+                "INSERT INTO ledger (mission_id, cell, bucket, sum_y, count) "
+                "SELECT ?, json_extract(j.value, '$[0]'), json_extract(j.value, '$[1]'), "
+                "json_extract(j.value, '$[2]'), json_extract(j.value, '$[3]') "
+                "FROM json_each(?) AS j WHERE true"
+            )
+            packed = json.dumps([list(r) for r in zip(*columns, strict=True)])
+            self.conn.exec_driver_sql(sql + upsert, (self.record.id, packed))
 
     def all_rows(self) -> CellExamples:
         """Every ledger row of the mission, by cell."""
         return _all_rows(self.conn, self.record.id)
 
-    def record_batch(self, batch_id: str, version: int, counts: dict) -> None:
+    def record_batch(
+        self,
+        batch_id: str,
+        version: int,
+        counts: dict,
+        vehicle: tuple[float, float] | None = None,
+    ) -> None:
+        """Mark a batch applied, with its counts and the vehicle position (scene CRS, m)."""
         self.conn.execute(
             insert(schema.batches).values(
                 mission_id=self.record.id,
@@ -170,6 +196,8 @@ class MissionTransaction:
                 version=version,
                 counts=json.dumps(counts),
                 applied_at=now(),
+                vehicle_x=None if vehicle is None else vehicle[0],
+                vehicle_y=None if vehicle is None else vehicle[1],
             )
         )
 
@@ -190,6 +218,7 @@ class MissionStore:
         self.url = url
         self.engine = _engine(url)
         schema.metadata.create_all(self.engine)
+        _add_missing_columns(self.engine)
 
     @classmethod
     def for_data_dir(cls, data_dir: str | Path, url: str | None = None) -> MissionStore:
@@ -203,14 +232,15 @@ class MissionStore:
         with self.engine.begin() as conn:
             conn.execute(insert(schema.missions).values(**_values(record)))
 
-    def get(self, mission_id: str) -> MissionRecord:
+    def _row(self, table: Table, key: str, missing: type[Exception], what: str) -> Row:
         with self.engine.connect() as conn:
-            row = conn.execute(
-                select(schema.missions).where(schema.missions.c.id == mission_id)
-            ).first()
+            row = conn.execute(select(table).where(table.c.id == key)).first()
         if row is None:
-            raise MissionNotFound(f"no mission {mission_id!r}")
-        return _record(row)
+            raise missing(f"no {what} {key!r}")
+        return row
+
+    def get(self, mission_id: str) -> MissionRecord:
+        return _record(self._row(schema.missions, mission_id, MissionNotFound, "mission"))
 
     def ids(self) -> list[str]:
         with self.engine.connect() as conn:
@@ -247,6 +277,17 @@ class MissionStore:
                 ).scalars()
             )
 
+    def track(self, mission_id: str) -> list[tuple[float, float]]:
+        """Vehicle positions (scene CRS, m) of the applied batches that had one, in order."""
+        t = schema.batches.c
+        with self.engine.connect() as conn:
+            rows = conn.execute(
+                select(t.vehicle_x, t.vehicle_y)
+                .where(t.mission_id == mission_id, t.vehicle_x.is_not(None))
+                .order_by(t.applied_at)
+            ).all()
+        return [(float(x), float(y)) for x, y in rows]
+
     def count_rows(self, mission_id: str) -> int:
         with self.engine.connect() as conn:
             return int(
@@ -274,12 +315,7 @@ class MissionStore:
 
     def snapshot(self, snapshot_id: str) -> tuple[dict, dict[str, np.ndarray]]:
         """(metadata, model arrays) of a snapshot."""
-        with self.engine.connect() as conn:
-            row = conn.execute(
-                select(schema.snapshots).where(schema.snapshots.c.id == snapshot_id)
-            ).first()
-        if row is None:
-            raise SnapshotNotFound(f"no snapshot {snapshot_id!r}")
+        row = self._row(schema.snapshots, snapshot_id, SnapshotNotFound, "snapshot")
         meta = {
             "id": row.id,
             "mission_id": row.mission_id,
@@ -311,6 +347,21 @@ def _all_rows(conn: Connection, mission_id: str) -> CellExamples:
             .order_by(t.cell)
         ).all()
     )
+
+
+def _add_missing_columns(engine: Engine) -> None:
+    """Bring tables made by an older version up to date: add the nullable columns they lack
+    (create_all never alters an existing table)."""
+    inspector = inspect(engine)
+    with engine.begin() as conn:
+        for table in schema.metadata.sorted_tables:
+            have = {c["name"] for c in inspector.get_columns(table.name)}
+            for column in table.columns:
+                if column.name not in have and column.nullable:
+                    kind = column.type.compile(dialect=engine.dialect)
+                    conn.exec_driver_sql(
+                        f'ALTER TABLE {table.name} ADD COLUMN "{column.name}" {kind}'
+                    )
 
 
 def _engine(url: str) -> Engine:

@@ -3,7 +3,8 @@
 - missions: one row per mission — scene, feature set, hyperparameters, alignment offset,
   model version and the data statistics (an npz blob of float64 arrays);
 - ledger: one row per (mission, scene cell) — the cell's training example;
-- batches: the batch ids applied to a mission, with the counts they produced (idempotency);
+- batches: the batch ids applied to a mission, with the counts they produced (idempotency)
+  and the vehicle position (scene CRS) when the client sent it: the track;
 - snapshots: frozen models (β, V) that other scenes with the same feature set can use.
 """
 
@@ -61,6 +62,8 @@ batches = Table(
     Column("version", Integer, nullable=False),
     Column("counts", Text, nullable=False),
     Column("applied_at", String(32), nullable=False),
+    Column("vehicle_x", Float(53), nullable=True),
+    Column("vehicle_y", Float(53), nullable=True),
 )
 
 snapshots = Table(

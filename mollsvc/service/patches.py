@@ -1,0 +1,42 @@
+"""The vehicle's prior patch: cost, σ_p and confidence on the scene grid around a point."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from mollsvc.errors import InvalidParameters
+from mollsvc.service.missions import MissionService, Prediction
+from tiles.grid import GridSpec, transform_xy
+
+
+def prior_patch(
+    service: MissionService,
+    mission_id: str,
+    x: float,
+    y: float,
+    radius_m: float,
+    crs: str | None = None,
+    max_radius_m: float = 250.0,
+) -> tuple[Prediction, GridSpec]:
+    """The square patch of scene cells covering the circle of `radius_m` around (x, y).
+
+    (x, y) in `crs` (default the scene's); returns the prediction and the patch's grid
+    (scene CRS, the window's transform). Cells outside the scene come back as NaN cost.
+    """
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise InvalidParameters("x and y must be finite numbers")
+    if not (0 < radius_m <= max_radius_m):
+        raise InvalidParameters(f"radius must be in (0, {max_radius_m:g}] m, got {radius_m:g}")
+    record = service.mission(mission_id)
+    grid = service.scenes.open(record.scene).grid
+    sx, sy = transform_xy(np.array([x]), np.array([y]), crs or grid.crs, grid.crs)
+    cx, cy = float(sx[0]), float(sy[0])
+    left, bottom, right, top = grid.bounds
+    if not (left - radius_m < cx < right + radius_m and bottom - radius_m < cy < top + radius_m):
+        raise InvalidParameters(
+            f"({x:g}, {y:g}) is more than {radius_m:g} m outside scene {record.scene!r}"
+        )
+    window = grid.window_for_bounds(cx - radius_m, cy - radius_m, cx + radius_m, cy + radius_m)
+    return service.predict(mission_id, window), grid.window_grid(window)
