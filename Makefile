@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DATA_DIR ?= mollsvc-data
 
-.PHONY: run test lint bench clean
+.PHONY: run test lint bench clean debs
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -18,8 +18,15 @@ $(STAMP): pyproject.toml | $(BIN)/python
 
 run: $(STAMP)
 	$(BIN)/mollsvc --data-dir $(DATA_DIR) sample
+	$(BIN)/mollsvc --data-dir $(DATA_DIR) serve
 
-test: $(STAMP)
+# Debian packages the tests use (the browser test skips with a reason when unavailable).
+debs:
+	@command -v chromium >/dev/null 2>&1 || { \
+	  (apt-get update -qq && apt-get install -y -qq chromium >/dev/null) \
+	  || echo "chromium could not be installed: the browser test will skip"; }
+
+test: $(STAMP) debs
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/python -m pytest -q

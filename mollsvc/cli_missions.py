@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import hashlib
 import json
 import sys
 from collections.abc import Iterator
@@ -67,8 +68,11 @@ def read_sample_batches(path: Path, batch_size: int) -> Iterator[tuple[str, np.n
     """Batches (batch_id, rows (n, 4)) of a CSV with columns x, y, cost, range_m[, batch_id].
 
     Without a batch_id column, rows are cut into `batch_size` batches with ids
-    "<file name>#<index>", so replaying the same log is idempotent.
+    "<first 16 hex of the file's SHA-256>#<index>": replaying the same log is idempotent,
+    and another log (even under the same name) is new data. With the column, each batch's
+    rows must be contiguous.
     """
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
     with open(path, newline="") as fh:
         reader = csv.DictReader(fh)
         missing = [c for c in SAMPLE_COLUMNS if c not in (reader.fieldnames or [])]
@@ -78,7 +82,7 @@ def read_sample_batches(path: Path, batch_size: int) -> Iterator[tuple[str, np.n
                 " [, batch_id]"
             )
         has_ids = "batch_id" in reader.fieldnames
-        current, rows, index = None, [], 0
+        current, rows, index, seen = None, [], 0, set()
         for line, rec in enumerate(reader, start=2):
             try:
                 row = [float(rec[c]) for c in SAMPLE_COLUMNS]
@@ -86,16 +90,43 @@ def read_sample_batches(path: Path, batch_size: int) -> Iterator[tuple[str, np.n
                 raise InvalidSamples(
                     f"{path}:{line}: x, y, cost, range_m must be numbers"
                 ) from None
-            key = rec["batch_id"] if has_ids else f"{path.name}#{index}"
+            key = rec["batch_id"] if has_ids else f"{digest}#{index}"
             if rows and (key != current or (not has_ids and len(rows) >= batch_size)):
                 yield current, np.array(rows)
+                seen.add(current)
                 rows = []
                 index += 1
-                key = rec["batch_id"] if has_ids else f"{path.name}#{index}"
+                key = rec["batch_id"] if has_ids else f"{digest}#{index}"
+            if key in seen:
+                raise InvalidSamples(
+                    f"{path}:{line}: batch_id {key!r} appears again after other batches; "
+                    "a batch's rows must be contiguous"
+                )
             current = key
             rows.append(row)
         if rows:
             yield current, np.array(rows)
+
+
+def _add_counts(totals: dict[str, int], result: dict) -> None:
+    for key, value in result.items():
+        if (
+            isinstance(value, int)
+            and not isinstance(value, bool)
+            and key
+            not in (
+                "model_version",
+                "n_examples",
+            )
+        ):
+            totals[key] = totals.get(key, 0) + value
+        elif isinstance(value, dict):
+            for reason, n in value.items():
+                totals[f"rejected_{reason}"] = totals.get(f"rejected_{reason}", 0) + n
+    totals["duplicate_batches"] = totals.get("duplicate_batches", 0) + int(result["duplicate"])
+    totals["batches"] = totals.get("batches", 0) + 1
+    totals["model_version"] = result["model_version"]
+    totals["n_examples"] = result["n_examples"]
 
 
 def _cmd_ingest(args: argparse.Namespace) -> int:
@@ -103,30 +134,17 @@ def _cmd_ingest(args: argparse.Namespace) -> int:
     path = Path(args.samples)
     if not path.is_file():
         raise InvalidSamples(f"no such file: {path}")
-    totals: dict[str, int] = {}
+    service.mission(args.mission)  # fail before any progress is drawn
     with open(path) as fh:
         n_rows = max(sum(1 for _ in fh) - 1, 0)
-    bar = tqdm(
+    totals: dict[str, int] = {}
+    with tqdm(
         total=n_rows, unit=" samples", file=sys.stderr, desc=f"ingest {path.name}", leave=False
-    )
-    for batch_id, rows in read_sample_batches(path, args.batch_size):
-        result = service.ingest(args.mission, SampleBatch.from_rows(batch_id, rows, args.crs))
-        for key, value in result.to_dict().items():
-            if (
-                isinstance(value, int)
-                and not isinstance(value, bool)
-                and key not in ("model_version", "n_examples")
-            ):
-                totals[key] = totals.get(key, 0) + value
-            elif isinstance(value, dict):
-                for reason, n in value.items():
-                    totals[f"rejected_{reason}"] = totals.get(f"rejected_{reason}", 0) + n
-        totals["duplicate_batches"] = totals.get("duplicate_batches", 0) + int(result.duplicate)
-        totals["batches"] = totals.get("batches", 0) + 1
-        totals["model_version"] = result.model_version
-        totals["n_examples"] = result.n_examples
-        bar.update(len(rows))
-    bar.close()
+    ) as bar:
+        for batch_id, rows in read_sample_batches(path, args.batch_size):
+            batch = SampleBatch.from_rows(batch_id, rows, args.crs)
+            _add_counts(totals, service.ingest(args.mission, batch).to_dict())
+            bar.update(len(rows))
     if args.json:
         print(json.dumps(totals, indent=2))
     else:

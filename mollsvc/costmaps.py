@@ -2,11 +2,11 @@
 
 Both scales are logarithmic in cost, as costs are distance ratios:
 - `occupancy` (nav_msgs/OccupancyGrid, int8): 1 … 99 for cost 16 … just below lethal,
-  100 for lethal (cost ≥ 65535 after clipping), -1 for unknown (no features or not
+  100 for lethal (cost at COST_MAX after clipping), -1 for unknown (no features or not
   confident);
 - `nav2` (nav2 costmap_2d, uint8): 0 … 252 for cost 16 … just below lethal, 254 lethal
   (LETHAL_OBSTACLE), 255 unknown (NO_INFORMATION).
-Level i of n covers ln cost in [ln 16 + i·Δ, ln 16 + (i+1)·Δ), Δ = (ln 65535 − ln 16) / n.
+Level i of n covers ln cost in [ln 16 + i·Δ, ln 16 + (i+1)·Δ), Δ = (ln COST_MAX − ln COST_MIN) / n.
 """
 
 from __future__ import annotations

@@ -244,6 +244,32 @@ def _warp_layer(
     return Layer(src.spec.kind, out.name, src.spec.kind, bands, str(src.spec.path))
 
 
+def plan_inputs(
+    inputs: Sequence[InputRaster],
+    resolution: float | None = None,
+    crs: CRS | str | None = None,
+    assigned: AssignedGeoref | None = None,
+) -> tuple[list[_Source], GridSpec]:
+    """Check inputs (readable, georeferenced or assigned, overlapping; imagery first) and
+    plan the scene grid, reading only headers. Raises InvalidInput saying what is wrong."""
+    inputs = list(inputs)
+    if not inputs:
+        raise InvalidInput("nothing to ingest: give at least one imagery input (--image or --bw)")
+    kinds = [i.kind for i in inputs]
+    for kind in set(kinds):
+        if kinds.count(kind) > 1:
+            raise InvalidInput(f"more than one {kind} input; give each kind at most once")
+    imagery = [i for i in inputs if i.kind in IMAGE_KINDS]
+    if not imagery:
+        raise InvalidInput("a scene needs imagery: give --image (colour) or --bw")
+    ordered = imagery + [i for i in inputs if i.kind not in IMAGE_KINDS]
+    sources = [_inspect(i, assigned) for i in ordered]
+    for src in sources:
+        _band_names(src)
+    grid = plan_grid(sources, resolution, CRS.from_user_input(crs) if crs else None)
+    return sources, grid
+
+
 def ingest_scene(
     store: SceneStore,
     name: str,
@@ -262,19 +288,7 @@ def ingest_scene(
     runs on the complete staged scene (e.g. to compute features) before it becomes visible.
     Raises InvalidInput for unusable inputs; nothing is left behind on failure.
     """
-    inputs = list(inputs)
-    if not inputs:
-        raise InvalidInput("nothing to ingest: give at least one imagery input (--image or --bw)")
-    kinds = [i.kind for i in inputs]
-    for kind in set(kinds):
-        if kinds.count(kind) > 1:
-            raise InvalidInput(f"more than one {kind} input; give each kind at most once")
-    imagery = [i for i in inputs if i.kind in IMAGE_KINDS]
-    if not imagery:
-        raise InvalidInput("a scene needs imagery: give --image (colour) or --bw")
-    ordered = imagery + [i for i in inputs if i.kind not in IMAGE_KINDS]
-    sources = [_inspect(i, assigned) for i in ordered]
-    grid = plan_grid(sources, resolution, CRS.from_user_input(crs) if crs else None)
+    sources, grid = plan_inputs(inputs, resolution, crs, assigned)
     any_assigned = any(s.assigned for s in sources)
     manifest: dict = {
         "name": name,

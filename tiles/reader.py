@@ -2,6 +2,8 @@
 
 A read may have any size and position: blocks it crosses are decoded once and cached;
 pixels outside the raster come back masked, filled with the raster's nodata (or 0).
+A reader may instead serve one internal overview of the file (`overview_level`: 0 is the
+first, half-resolution level), with that level's width, height and transform.
 """
 
 from __future__ import annotations
@@ -22,27 +24,47 @@ class RasterReader:
 
     Returned arrays are masked, shaped (bands, rows, cols), in the file's dtype; the mask is
     True where there is no data (outside the raster, nodata, or masked in the file).
+    With `overview_level` it reads that internal overview instead (`width`, `height` and
+    `transform` are the level's, as GDAL reports them); band metadata is the full raster's.
     """
 
-    def __init__(self, path: str | Path, cache: BlockCache) -> None:
+    def __init__(
+        self, path: str | Path, cache: BlockCache, overview_level: int | None = None
+    ) -> None:
         self.path = str(path)
         self.cache = cache
+        self.overview_level = overview_level
         self._handles: queue.SimpleQueue[rasterio.DatasetReader] = queue.SimpleQueue()
         with rasterio.open(self.path) as ds:
             self.count = ds.count
-            self.width, self.height = ds.width, ds.height
             self.dtype = np.dtype(ds.dtypes[0])
             self.nodata = ds.nodata
+            # GDAL's overview datasets do not carry descriptions, scales or offsets
             self.descriptions = tuple(ds.descriptions)
             self.scales, self.offsets = tuple(ds.scales), tuple(ds.offsets)
+            self.crs = ds.crs
+            levels = len(ds.overviews(1))
+        if overview_level is not None and not 0 <= overview_level < levels:
+            raise ValueError(
+                f"{self.path} has overview levels 0–{levels - 1}, not {overview_level}"
+                if levels
+                else f"{self.path} has no overviews (asked for level {overview_level})"
+            )
+        with self._open() as ds:
+            self.width, self.height = ds.width, ds.height
             self.block_rows, self.block_cols = ds.block_shapes[0]
-            self.transform, self.crs = ds.transform, ds.crs
+            self.transform = ds.transform
+
+    def _open(self) -> rasterio.DatasetReader:
+        if self.overview_level is None:
+            return rasterio.open(self.path)
+        return rasterio.open(self.path, overview_level=self.overview_level)
 
     def _acquire(self) -> rasterio.DatasetReader:
         try:
             return self._handles.get_nowait()
         except queue.Empty:
-            return rasterio.open(self.path)
+            return self._open()
 
     def _load_block(self, block_row: int, block_col: int) -> np.ma.MaskedArray:
         window = Window(
@@ -60,7 +82,8 @@ class RasterReader:
     def block(self, block_row: int, block_col: int) -> np.ma.MaskedArray:
         """One decoded block (bands, rows, cols), from the cache; read-only."""
         return self.cache.get(
-            (self.path, block_row, block_col), lambda: self._load_block(block_row, block_col)
+            (self.path, self.overview_level, block_row, block_col),
+            lambda: self._load_block(block_row, block_col),
         )
 
     def read(self, window: Window, bands: list[int] | None = None) -> np.ma.MaskedArray:
@@ -116,6 +139,8 @@ class RasterReader:
         mask = np.ones((len(rows), self.count), bool)
         inside = (rows >= 0) & (rows < self.height) & (cols >= 0) & (cols < self.width)
         idx = np.flatnonzero(inside)
+        if not len(idx):
+            return np.ma.MaskedArray(out, mask=mask)
         block_id = (rows[idx] // self.block_rows) * 1_000_000 + cols[idx] // self.block_cols
         order = np.argsort(block_id, kind="stable")
         idx, block_id = idx[order], block_id[order]

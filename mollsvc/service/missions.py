@@ -164,6 +164,8 @@ class MissionService:
         self.missions = missions
         self.featuresets = FeatureSetRegistry(scenes.data_dir)
         self._models: dict[str, tuple[int, BayesianLinearModel]] = {}
+        # the last record read of each mission, reused while its version is unchanged
+        self._records: dict[str, MissionRecord] = {}
         self._verified: set[str] = set()
         self._lock = threading.Lock()
 
@@ -214,7 +216,16 @@ class MissionService:
         a rebuild from the ledger (and replaced by it, with a warning, if they differ)."""
         if mission_id not in self._verified:
             self.verify(mission_id)
-        return self.missions.get(mission_id)
+        with self._lock:
+            cached = self._records.get(mission_id)
+        if cached is not None and (cached.version, cached.updated_at) == self.missions.stamp(
+            mission_id
+        ):
+            return cached
+        record = self.missions.get(mission_id)
+        with self._lock:
+            self._records[mission_id] = record
+        return record
 
     def hyper(self, record: MissionRecord) -> Hyperparameters:
         return Hyperparameters.from_dict(record.params)

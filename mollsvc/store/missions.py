@@ -242,6 +242,16 @@ class MissionStore:
     def get(self, mission_id: str) -> MissionRecord:
         return _record(self._row(schema.missions, mission_id, MissionNotFound, "mission"))
 
+    def stamp(self, mission_id: str) -> tuple[int, str]:
+        """(model version, updated_at) of a mission: a cheap query that tells whether a
+        record read earlier is still current (every save changes updated_at)."""
+        t = schema.missions.c
+        with self.engine.connect() as conn:
+            row = conn.execute(select(t.version, t.updated_at).where(t.id == mission_id)).first()
+        if row is None:
+            raise MissionNotFound(f"no mission {mission_id!r}")
+        return int(row.version), row.updated_at
+
     def ids(self) -> list[str]:
         with self.engine.connect() as conn:
             return list(

@@ -1,0 +1,84 @@
+"""The FastAPI application: settings, services, middleware, routers, error table."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
+
+from api.errors import register_error_handlers
+from api.metrics import BodyLimitMiddleware, LatencyMiddleware, Metrics
+from api.routes import health, jobs, missions, scenes, tiles, viewer
+from api.settings import Settings
+from mollsvc.service.missions import MissionService
+from mollsvc.service.scenes import register_sample_scene
+from mollsvc.service.tiles import TileService
+from tiles.colormaps import UnknownColormap
+from tiles.web import TileOutsideTMS, UnsupportedTMS
+from workers.runner import JobNotFound, JobRunner
+
+log = logging.getLogger(__name__)
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The app on `settings` (default: read from the environment)."""
+    settings = settings or Settings()
+    service = MissionService.open(
+        settings.data_dir, settings.database_url, settings.cache_mb * 1024 * 1024
+    )
+    if settings.register_sample:
+        register_sample_scene(service.scenes)
+    runner = JobRunner(settings.data_dir)
+    tile_service = TileService(service, settings.tile_cache_mb * 1024 * 1024)
+    metrics = Metrics({"blocks": service.scenes.cache.stats, "tiles": tile_service.encoded.stats})
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        bridge = None
+        if settings.zenoh:
+            from api.zenoh_bridge import ZenohBridge
+
+            bridge = ZenohBridge(app, settings)
+            bridge.start()
+        yield
+        if bridge is not None:
+            bridge.stop()
+        runner.shutdown()
+
+    app = FastAPI(
+        title="mollsvc",
+        summary="Online self-supervised traversal-cost learning from overhead imagery",
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.service = service
+    app.state.jobs = runner
+    app.state.metrics = metrics
+    app.state.tiles = tile_service
+    for router in (
+        health.router,
+        scenes.router,
+        missions.router,
+        tiles.router,
+        jobs.router,
+        viewer.router,
+    ):
+        app.include_router(router)
+    viewer.mount_static(app)
+    register_error_handlers(
+        app, {JobNotFound: 404, TileOutsideTMS: 404, UnsupportedTMS: 404, UnknownColormap: 404}
+    )
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    if settings.cors_origins:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_origins,
+            allow_methods=["GET", "POST"],
+            allow_headers=["Authorization", "Content-Type", "If-None-Match"],
+            expose_headers=["ETag", "X-Transform", "X-CRS", "X-Model-Version"],
+        )
+    app.add_middleware(LatencyMiddleware, metrics=metrics)
+    return app

@@ -1,0 +1,34 @@
+"""Shared route dependencies: the service objects held by the app."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import Depends, Request
+
+from api.metrics import Metrics
+from api.settings import Settings
+from mollsvc.service.missions import MissionService
+from workers.runner import JobRunner
+
+
+def _service(request: Request) -> MissionService:
+    return request.app.state.service
+
+
+def _jobs(request: Request) -> JobRunner:
+    return request.app.state.jobs
+
+
+def _settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+def _metrics(request: Request) -> Metrics:
+    return request.app.state.metrics
+
+
+ServiceDep = Annotated[MissionService, Depends(_service)]
+JobsDep = Annotated[JobRunner, Depends(_jobs)]
+SettingsDep = Annotated[Settings, Depends(_settings)]
+MetricsDep = Annotated[Metrics, Depends(_metrics)]

@@ -1,0 +1,1 @@
+"""One router per resource: health, scenes, missions, tiles, jobs, the map viewer."""

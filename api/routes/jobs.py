@@ -1,0 +1,18 @@
+"""Background jobs: state, progress, result."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Depends
+
+from api.auth import Caller, require_reader
+from api.deps import JobsDep
+
+router = APIRouter(tags=["jobs"])
+
+
+@router.get("/jobs/{job_id}")
+def get_job(job_id: str, jobs: JobsDep, _: Annotated[Caller, Depends(require_reader)]) -> dict:
+    """State (queued, running, done, failed), progress 0–1 with a message, result or error."""
+    return jobs.get(job_id)

@@ -1,0 +1,43 @@
+"""Server settings, read once from the environment (prefix MOLLSVC_) or given explicitly.
+
+Tokens are a JSON object in MOLLSVC_TOKENS mapping a bearer token to its grant, e.g.
+{"s3cret": {"role": "admin"}, "v3h": {"role": "vehicle", "mission": "m0123abcd4567"}}.
+Roles: admin (everything), analyst (reads everything), vehicle (pushes samples to and reads
+its own mission only). With no tokens every request is admin, and the server binds to
+loopback only.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Grant(BaseModel):
+    role: Literal["admin", "analyst", "vehicle"]
+    mission: str | None = None
+
+
+class Settings(BaseSettings):
+    """Every setting of the server; env var MOLLSVC_<NAME> (e.g. MOLLSVC_DATA_DIR)."""
+
+    model_config = SettingsConfigDict(env_prefix="MOLLSVC_", extra="ignore")
+
+    data_dir: Path = Path("mollsvc-data")
+    database_url: str | None = None
+    cache_mb: int = 512
+    host: str = "127.0.0.1"
+    port: int = 8000
+    tokens: dict[str, Grant] = {}
+    cors_origins: list[str] = []
+    max_body_bytes: int = 16 * 1024 * 1024
+    max_patch_radius_m: float = 250.0
+    max_json_patch_radius_m: float = 40.0
+    tile_cache_mb: int = 64
+    register_sample: bool = True
+    zenoh: bool = False
+    zenoh_listen: list[str] = ["tcp/127.0.0.1:7447"]
+    zenoh_connect: list[str] = []
