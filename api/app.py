@@ -8,6 +8,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
+from threadpoolctl import threadpool_limits
 
 from api.errors import register_error_handlers
 from api.metrics import BodyLimitMiddleware, LatencyMiddleware, Metrics
@@ -26,6 +27,7 @@ log = logging.getLogger(__name__)
 def create_app(settings: Settings | None = None) -> FastAPI:
     """The app on `settings` (default: read from the environment)."""
     settings = settings or Settings()
+    threadpool_limits(settings.blas_threads, user_api="blas")
     service = MissionService.open(
         settings.data_dir, settings.database_url, settings.cache_mb * 1024 * 1024
     )

@@ -38,6 +38,9 @@ class Settings(BaseSettings):
     max_json_patch_radius_m: float = 40.0
     tile_cache_mb: int = 64
     register_sample: bool = True
+    # the server runs requests in parallel threads; multi-threaded BLAS on the small
+    # per-tile products only contends with them (measured 4x slower per tile)
+    blas_threads: int = 1
     zenoh: bool = False
     zenoh_listen: list[str] = ["tcp/127.0.0.1:7447"]
     zenoh_connect: list[str] = []
