@@ -19,11 +19,12 @@ from tqdm import tqdm
 
 from mollsvc.cli_missions import add_mission_commands
 from mollsvc.errors import MollsvcError
-from mollsvc.features import FeatureParams
+from mollsvc.features import FeatureParams, FeatureSet
 from mollsvc.service.previews import write_previews
 from mollsvc.service.scenes import (
     FeatureSetRegistry,
     ingest,
+    load_feature_set_file,
     register_sample_scene,
     scene_summary,
 )
@@ -72,6 +73,13 @@ def _parse_origin(text: str) -> tuple[float, float]:
     return x, y
 
 
+def _feature_set(data_dir: str, ref: str) -> FeatureSet:
+    """A saved feature set by id, or one in a JSON file."""
+    if Path(ref).suffix == ".json" and Path(ref).is_file():
+        return load_feature_set_file(ref)
+    return FeatureSetRegistry(data_dir).load(ref)
+
+
 def _cmd_scene_ingest(args: argparse.Namespace) -> int:
     inputs = [
         InputRaster(kind, Path(path))
@@ -87,9 +95,7 @@ def _cmd_scene_ingest(args: argparse.Namespace) -> int:
             raise UsageError(f"--pixel-size must be > 0 m, got {args.pixel_size}")
         assigned = AssignedGeoref(crs, args.pixel_size, _parse_origin(args.origin))
     store = _store(args)
-    featureset = (
-        FeatureSetRegistry(args.data_dir).load(args.feature_set) if args.feature_set else None
-    )
+    featureset = _feature_set(args.data_dir, args.feature_set) if args.feature_set else None
     params = FeatureParams(
         gabor_wavelength_m=args.gabor_wavelength,
         window_m=args.window,
@@ -245,7 +251,7 @@ def build_parser(extra: Sequence[AddCommands] = ()) -> argparse.ArgumentParser:
     feats = p.add_argument_group("features")
     feats.add_argument("--no-features", action="store_true", help="store the scene only")
     feats.add_argument(
-        "--feature-set", help="apply a saved feature set (id) instead of fitting one"
+        "--feature-set", help="apply a saved feature set (id, or a .json file) instead of fitting"
     )
     feats.add_argument(
         "--gabor-wavelength", type=float, default=FeatureParams.gabor_wavelength_m, help="m"

@@ -282,3 +282,10 @@ def test_raster_written_by_costmap_reads_in_rasterio(tmp_path, client, trained) 
     path.write_bytes(client.get(f"/missions/{trained}/costmap.tif").content)
     with rasterio.open(path) as ds:
         assert ds.crs.to_epsg() == 32640
+
+
+@pytest.mark.parametrize("ref", ["/etc/passwd", "../featuresets/x.json", "fs-../../etc"])
+def test_feature_set_is_taken_by_id_never_by_path(client, ref) -> None:
+    r = client.post("/missions", json={"scene": "dubai-sample", "feature_set": ref})
+    assert 400 <= r.status_code < 500
+    assert "root:" not in r.text

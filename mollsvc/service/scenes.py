@@ -7,6 +7,7 @@ applied to another (`ingest(..., featureset=…)`), giving features in the same 
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -21,6 +22,7 @@ from tiles.ingest import AssignedGeoref, InputRaster, ingest_scene
 from tiles.store import Scene, SceneStore, write_json_atomic
 
 Progress = Callable[[float, str], None]
+FEATURESET_ID = re.compile(r"^fs-[0-9a-f]{12}$")
 
 
 def _no_progress(fraction: float, message: str) -> None:
@@ -43,18 +45,22 @@ class FeatureSetRegistry:
     def ids(self) -> list[str]:
         return sorted(p.stem for p in self.root.glob("fs-*.json")) if self.root.is_dir() else []
 
-    def load(self, ref: str) -> FeatureSet:
-        """A feature set by id (`fs-…`) or from a JSON file path (CLI use only)."""
-        path = self.root / f"{ref}.json"
-        if not path.is_file():
-            path = Path(ref)
-        if not path.is_file():
+    def load(self, featureset_id: str) -> FeatureSet:
+        """A saved feature set by id (`fs-` and 12 hex digits); never a path."""
+        path = self.root / f"{featureset_id}.json"
+        if not FEATURESET_ID.match(featureset_id) or not path.is_file():
             known = ", ".join(self.ids()) or "none"
-            raise InvalidInput(f"no feature set {ref!r} (saved: {known})")
-        try:
-            return FeatureSet.from_dict(json.loads(path.read_text()))
-        except (ValueError, KeyError, TypeError) as exc:
-            raise InvalidInput(f"{path} is not a feature set: {exc}") from None
+            raise InvalidInput(f"no feature set {featureset_id!r} (saved: {known})")
+        return load_feature_set_file(path)
+
+
+def load_feature_set_file(path: str | Path) -> FeatureSet:
+    """A feature set from a JSON file (command line only; HTTP takes ids)."""
+    path = Path(path)
+    try:
+        return FeatureSet.from_dict(json.loads(path.read_text()))
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise InvalidInput(f"{path} is not a readable feature set: {exc}") from None
 
 
 def ingest(
