@@ -1,4 +1,5 @@
-"""Full feature stack over the Autzen ortho (14.2 Mpx): Mpx/s end to end and peak RSS.
+"""Full feature stack over the Autzen ortho (14.2 Mpx source, 15.2 Mpx once warped to UTM):
+Mpx/s end to end and peak RSS.
 
 Ours: `mollsvc.service.features` (fit on a subsample, blockwise with halos on 2 threads,
 stored as an int8 COG). Reference: the straightforward whole-image implementation — the
@@ -167,7 +168,7 @@ def main() -> None:
     compute_rate = ours["mpx"] / ours["blocks_s"]
     rows = [
         (
-            "end to end, Mpx/s (14.2 Mpx)",
+            f"end to end, Mpx/s ({ours['mpx']:.1f} Mpx)",
             f"{rate:.2f}",
             f"{rate_ref:.2f}",
             f"{rate / rate_ref:.1f}×",
