@@ -13,6 +13,7 @@ from threadpoolctl import threadpool_limits
 from api.errors import register_error_handlers
 from api.metrics import BodyLimitMiddleware, LatencyMiddleware, Metrics
 from api.routes import health, jobs, missions, scenes, tiles, viewer
+from api.routes.missions import SamplesIn
 from api.settings import Settings
 from mollsvc.service.missions import MissionService
 from mollsvc.service.scenes import register_sample_scene
@@ -83,4 +84,22 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             expose_headers=["ETag", "X-Transform", "X-CRS", "X-Model-Version"],
         )
     app.add_middleware(LatencyMiddleware, metrics=metrics)
+    _document_body_models(app)
     return app
+
+
+def _document_body_models(app: FastAPI) -> None:
+    """Add the models of bodies that routes parse themselves (JSON or .npy) to the OpenAPI
+    components, where their requestBody references point."""
+    build = app.openapi
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            document = build()
+            schemas = document.setdefault("components", {}).setdefault("schemas", {})
+            body = SamplesIn.model_json_schema(ref_template="#/components/schemas/{model}")
+            schemas.update(body.pop("$defs", {}))
+            schemas["SamplesIn"] = body
+        return app.openapi_schema
+
+    app.openapi = openapi

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from pydantic import BaseModel
 
 from mollsvc.errors import (
     IncompatibleFeatureSet,
@@ -35,8 +37,42 @@ STATUS: dict[type[Exception], int] = {
 }
 
 
+class ErrorOut(BaseModel):
+    """Every error answer: what was wrong and what is accepted."""
+
+    detail: str
+
+
+ERROR_RESPONSES: dict[int | str, dict] = {
+    status: {"model": ErrorOut, "description": text}
+    for status, text in {
+        401: "missing or unknown bearer token",
+        403: "the token's role may not do this",
+        404: "no such scene, mission, job, layer or tile",
+        409: "conflicts with what exists",
+        413: "request body too large",
+        415: "unsupported content type",
+        422: "invalid input",
+    }.items()
+}
+
+
+async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+    """FastAPI's own validation errors, as one message like every other error."""
+    parts = []
+    for error in exc.errors():
+        where = ".".join(str(p) for p in error.get("loc", ()))
+        parts.append(f"{where}: {error.get('msg')}" if where else str(error.get("msg")))
+    return JSONResponse(
+        {"detail": "invalid request: " + "; ".join(parts)},
+        status_code=422,
+        headers={"Cache-Control": "no-store"},
+    )
+
+
 def register_error_handlers(app: FastAPI, extra: dict[type[Exception], int] | None = None) -> None:
     """Answer each domain exception with its status and {"detail": message}; never cache."""
+    app.add_exception_handler(RequestValidationError, _validation_error)
     table = {**STATUS, **(extra or {})}
     for exc_type, status in table.items():
 

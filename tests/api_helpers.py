@@ -56,5 +56,30 @@ def tick_samples(
     return np.stack([x, y, noisy, d], axis=1), vehicle
 
 
+def push_batches(
+    client: object,
+    mission: str,
+    ticks: range,
+    seed: int = 3,
+    start: tuple[int, int] = (150, 200),
+    step: tuple[int, int] = (40, 30),
+) -> None:
+    """POST one perception batch per tick along a line of the sample scene (cells from
+    `start` by `step` per tick), each with its vehicle position; asserts 200."""
+    cost, rng = truth_cost(), np.random.default_rng(seed)
+    for t in ticks:
+        row, col = start[0] + step[0] * t, start[1] + step[1] * t
+        rows, vehicle = tick_samples(cost, row, col, rng)
+        r = client.post(
+            f"/missions/{mission}/samples",
+            json={
+                "batch_id": f"t{t}",
+                "vehicle": {"x": vehicle[0], "y": vehicle[1]},
+                "samples": rows.tolist(),
+            },
+        )
+        assert r.status_code == 200, r.text
+
+
 def make_app(data_dir: Path, **settings: object):
     return create_app(Settings(data_dir=data_dir, **settings))

@@ -13,7 +13,7 @@ from rasterio.io import MemoryFile
 from rasterio.windows import Window
 
 from mollsvc.costmaps import to_scale
-from tests.api_helpers import make_app, tick_samples, truth_cost
+from tests.api_helpers import make_app, push_batches, tick_samples, truth_cost
 
 
 @pytest.fixture(scope="module")
@@ -38,18 +38,7 @@ def mission(client: TestClient) -> str:
 
 @pytest.fixture(scope="module")
 def trained(client: TestClient, mission: str) -> str:
-    cost, rng = truth_cost(), np.random.default_rng(3)
-    for t in range(12):
-        rows, vehicle = tick_samples(cost, 150 + 40 * t, 200 + 30 * t, rng)
-        r = client.post(
-            f"/missions/{mission}/samples",
-            json={
-                "batch_id": f"t{t}",
-                "vehicle": {"x": vehicle[0], "y": vehicle[1]},
-                "samples": rows.tolist(),
-            },
-        )
-        assert r.status_code == 200, r.text
+    push_batches(client, mission, range(12))
     return mission
 
 

@@ -79,8 +79,13 @@ class GridSpec:
 
     def xy_to_rowcol(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Integer (row, col) of pixels containing world points x, y (metres); may be outside."""
-        cols = np.floor((np.asarray(x, dtype=np.float64) - self.transform.c) / self.transform.a)
-        rows = np.floor((np.asarray(y, dtype=np.float64) - self.transform.f) / self.transform.e)
+        with np.errstate(over="ignore", invalid="ignore"):
+            cols = np.floor((np.asarray(x, np.float64) - self.transform.c) / self.transform.a)
+            rows = np.floor((np.asarray(y, np.float64) - self.transform.f) / self.transform.e)
+        # far-away or non-finite points land far outside the grid, without int64 overflow
+        big = float(2**62)
+        rows = np.clip(np.nan_to_num(rows, nan=-big, posinf=big, neginf=-big), -big, big)
+        cols = np.clip(np.nan_to_num(cols, nan=-big, posinf=big, neginf=-big), -big, big)
         return rows.astype(np.int64), cols.astype(np.int64)
 
     def rowcol_to_xy(self, rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -8,8 +8,9 @@ from fastapi import APIRouter, Depends
 
 from api.auth import Caller, require_reader
 from api.deps import JobsDep
+from api.errors import ERROR_RESPONSES
 
-router = APIRouter(tags=["jobs"])
+router = APIRouter(tags=["jobs"], responses=ERROR_RESPONSES)
 
 
 @router.get("/jobs/{job_id}")

@@ -17,12 +17,13 @@ from starlette.background import BackgroundTask
 
 from api.auth import Caller, caller, require_admin, require_mission_reader, require_mission_writer
 from api.deps import MetricsDep, ServiceDep, SettingsDep
+from api.errors import ERROR_RESPONSES
 from api.patches import NPY_MEDIA, encode_patch
 from mollsvc.errors import InvalidSamples
 from mollsvc.service.missions import Hyperparameters, SampleBatch
 from mollsvc.service.predictions import write_prediction_tif
 
-router = APIRouter(tags=["missions"])
+router = APIRouter(tags=["missions"], responses=ERROR_RESPONSES)
 
 MAX_SAMPLES = 100_000
 
@@ -77,7 +78,7 @@ def get_mission(
         "requestBody": {
             "required": True,
             "content": {
-                "application/json": {"schema": SamplesIn.model_json_schema()},
+                "application/json": {"schema": {"$ref": "#/components/schemas/SamplesIn"}},
                 NPY_MEDIA: {"schema": {"type": "string", "format": "binary"}},
             },
         },
@@ -112,7 +113,9 @@ async def post_samples(
         try:
             rows = np.load(io.BytesIO(body), allow_pickle=False)
         except Exception:
-            raise InvalidSamples("body is not a .npy array (np.save format)") from None
+            rows = None
+        if not isinstance(rows, np.ndarray):
+            raise InvalidSamples("body is not a .npy array (np.save format; not .npz)")
         if rows.ndim != 2 or rows.shape[1] != 4 or rows.dtype.kind not in "fiu":
             raise InvalidSamples(f"need an (n, 4) numeric array, got {rows.shape} {rows.dtype}")
         if len(rows) > MAX_SAMPLES:
@@ -148,7 +151,16 @@ def _first_error(exc: ValueError) -> str:
     return f"invalid samples body: {exc}"
 
 
-@router.get("/missions/{mission}/prior")
+@router.get(
+    "/missions/{mission}/prior",
+    response_class=Response,
+    responses={
+        200: {
+            "description": "the patch (by format)",
+            "content": {"application/x-npy": {}, "image/tiff": {}, "application/json": {}},
+        }
+    },
+)
 def get_prior(
     mission: str,
     service: ServiceDep,
@@ -176,7 +188,11 @@ def get_prior(
     return Response(body, media_type=media, headers=headers)
 
 
-@router.get("/missions/{mission}/costmap.tif")
+@router.get(
+    "/missions/{mission}/costmap.tif",
+    response_class=FileResponse,
+    responses={200: {"description": "COG: cost, sigma, confidence", "content": {"image/tiff": {}}}},
+)
 def get_costmap(
     mission: str, service: ServiceDep, _: Annotated[Caller, Depends(require_mission_reader)]
 ) -> FileResponse:

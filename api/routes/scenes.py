@@ -12,12 +12,13 @@ from rasterio.crs import CRS
 
 from api.auth import Caller, require_admin, require_reader
 from api.deps import JobsDep, ServiceDep
+from api.errors import ERROR_RESPONSES
 from mollsvc.errors import InvalidInput, SceneExists
 from mollsvc.service.scenes import ingest, scene_summary
 from tiles.ingest import AssignedGeoref, InputRaster, plan_inputs
 from tiles.store import check_scene_name
 
-router = APIRouter(tags=["scenes"])
+router = APIRouter(tags=["scenes"], responses=ERROR_RESPONSES)
 
 UPLOAD_KINDS = ("image", "bw", "dem", "dsm", "dtm")
 

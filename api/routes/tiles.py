@@ -14,11 +14,12 @@ from fastapi.responses import Response
 
 from api.auth import Caller, require_mission_reader, require_reader
 from api.deps import ServiceDep
+from api.errors import ERROR_RESPONSES
 from mollsvc.service.tiles import FORMATS, MISSION_LAYERS, TileRequest, TileService
 from tiles.colormaps import legend_png
 from tiles.web import WEB_MERCATOR_ID, tilejson, tms_for, wmts_capabilities
 
-router = APIRouter(tags=["tiles"])
+router = APIRouter(tags=["tiles"], responses=ERROR_RESPONSES)
 
 CACHE_CONTROL = "public, max-age=60"
 
@@ -33,13 +34,26 @@ TilesDep = Annotated[TileService, Depends(_tiles)]
 def _answer(request: Request, tiles: TileService, req: TileRequest) -> Response:
     etag = tiles.etag(req)
     headers = {"ETag": etag, "Cache-Control": CACHE_CONTROL}
-    if request.headers.get("if-none-match") == etag:
+    if _matches(request.headers.get("if-none-match"), etag):
         return Response(status_code=304, headers=headers)
     body, _ = tiles.tile_bytes(req)
     return Response(body, media_type=FORMATS[req.fmt], headers=headers)
 
 
-@router.get("/scenes/{scene}/tiles/{tms}/{z}/{x}/{y}.{fmt}")
+TILE_CONTENT = {
+    200: {
+        "description": "the tile (png, npy or tif by the path's extension)",
+        "content": {"image/png": {}, "application/x-npy": {}, "image/tiff": {}},
+    },
+    304: {"description": "not modified (If-None-Match matched the ETag)"},
+}
+
+
+@router.get(
+    "/scenes/{scene}/tiles/{tms}/{z}/{x}/{y}.{fmt}",
+    response_class=Response,
+    responses=TILE_CONTENT,
+)
 def scene_tile(
     request: Request,
     scene: str,
@@ -57,7 +71,11 @@ def scene_tile(
     return _answer(request, tiles, TileRequest("scene", scene, layer, tms, z, x, y, fmt, style))
 
 
-@router.get("/missions/{mission}/tiles/{tms}/{z}/{x}/{y}.{fmt}")
+@router.get(
+    "/missions/{mission}/tiles/{tms}/{z}/{x}/{y}.{fmt}",
+    response_class=Response,
+    responses=TILE_CONTENT,
+)
 def mission_tile(
     request: Request,
     mission: str,
@@ -74,6 +92,14 @@ def mission_tile(
     """A tile of the mission's prior: cost (distance ratio; PNG on a log colour scale),
     sigma (σ_p, ln cost) or confidence (1/0)."""
     return _answer(request, tiles, TileRequest("mission", mission, layer, tms, z, x, y, fmt, style))
+
+
+def _matches(if_none_match: str | None, etag: str) -> bool:
+    """If-None-Match semantics (RFC 9110): `*`, or any listed tag, weak or strong."""
+    if not if_none_match:
+        return False
+    tags = {t.strip().removeprefix("W/") for t in if_none_match.split(",")}
+    return "*" in tags or etag in tags
 
 
 def _base(request: Request) -> str:
@@ -115,7 +141,11 @@ def scene_tilejson(
     return tilejson(f"{scene} {layer}", url, grid, tms_for(WEB_MERCATOR_ID, grid))
 
 
-@router.get("/missions/{mission}/WMTSCapabilities.xml")
+@router.get(
+    "/missions/{mission}/WMTSCapabilities.xml",
+    response_class=Response,
+    responses={200: {"description": "WMTS 1.0.0 capabilities", "content": {"application/xml": {}}}},
+)
 def mission_wmts(
     request: Request,
     mission: str,
@@ -145,7 +175,11 @@ def mission_wmts(
     return Response(xml, media_type="application/xml")
 
 
-@router.get("/legend/{name}.png")
+@router.get(
+    "/legend/{name}.png",
+    response_class=Response,
+    responses={200: {"description": "colour bar", "content": {"image/png": {}}}},
+)
 def legend(name: str) -> Response:
     """A colour bar with labelled ticks for a colour map (cost, sigma, confidence, feature)."""
     return Response(

@@ -3,6 +3,8 @@
 "use strict";
 const base = new URL(".", window.location.href);
 const api = (path) => new URL(path, base).toString();
+// a tile URL template: URL() percent-encodes the {z}/{x}/{y} placeholders Leaflet fills in
+const template = (path) => api(path).replace(/%7B/g, "{").replace(/%7D/g, "}");
 const tokenBox = document.getElementById("token");
 const missionBox = document.getElementById("mission");
 const statusBox = document.getElementById("status");
@@ -25,7 +27,7 @@ const control = L.control.layers(null, null, { collapsed: false }).addTo(map);
 let layers = {}, current = null, version = -1, timer = null;
 
 function tileLayer(path, opts) {
-  return L.tileLayer(auth(api(path)), Object.assign({ tileSize: 256, maxNativeZoom: opts.maxzoom,
+  return L.tileLayer(auth(template(path)), Object.assign({ tileSize: 256, maxNativeZoom: opts.maxzoom,
     maxZoom: opts.maxzoom + 3, minZoom: 0, bounds: opts.bounds }, opts));
 }
 
@@ -77,7 +79,7 @@ async function refresh() {
   if (mission.model_version === version || id !== current) return;
   version = mission.model_version;
   for (const name of ["cost", "sigma", "confidence"]) {
-    layers[name].setUrl(auth(api("missions/" + id + "/tiles/WebMercatorQuad/{z}/{x}/{y}.png?layer=" +
+    layers[name].setUrl(auth(template("missions/" + id + "/tiles/WebMercatorQuad/{z}/{x}/{y}.png?layer=" +
       name + "&v=" + version)));
   }
   const examples = await getJSON("missions/" + id + "/examples.geojson?limit=3000");

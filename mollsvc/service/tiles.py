@@ -138,7 +138,12 @@ class TileService:
         if req.fmt == "npy":
             return encode_npy(tile.data, tile.mask)
         if req.fmt == "tif":
-            return encode_geotiff(tile.data, tile.mask, tile.crs, tile.transform, [req.layer])
+            names = [req.layer]
+            if req.kind == "scene" and req.layer in ("image", "bw"):
+                names = list(self.service.scenes.open(req.id).layer(req.layer).bands)
+            return encode_geotiff(
+                tile.data, tile.mask, tile.crs, tile.transform, names[: tile.data.shape[0]]
+            )
         if req.kind == "scene" and req.layer in ("image", "bw"):
             return encode_png_rgba(rgb8(tile.data), tile.mask)
         if req.kind == "scene":
