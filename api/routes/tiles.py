@@ -32,11 +32,11 @@ TilesDep = Annotated[TileService, Depends(_tiles)]
 
 
 def _answer(request: Request, tiles: TileService, req: TileRequest) -> Response:
-    etag = tiles.etag(req)
+    etag, record = tiles.lookup(req)
     headers = {"ETag": etag, "Cache-Control": CACHE_CONTROL}
     if _matches(request.headers.get("if-none-match"), etag):
         return Response(status_code=304, headers=headers)
-    body, _ = tiles.tile_bytes(req)
+    body = tiles.tile_bytes(req, etag, record)
     return Response(body, media_type=FORMATS[req.fmt], headers=headers)
 
 

@@ -12,6 +12,7 @@ Units: x are feature values (rescaled to [-1, 1] by the feature set), y is ln co
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Self
 
 import numpy as np
@@ -193,6 +194,13 @@ class Posterior:
         v = scipy.linalg.cho_solve((self.chol, True), np.eye(k))
         return 0.5 * (v + v.T)
 
+    @cached_property
+    def _weights(self) -> Array:
+        """W = [L⁻ᵀ | β̂] (k, k+1): a row block X @ W holds (L⁻¹x)ᵀ in its first k columns and
+        μ in the last. Computed once per posterior."""
+        linv = scipy.linalg.solve_triangular(self.chol, np.eye(self.mean.shape[0]), lower=True)
+        return np.concatenate([linv.T, self.mean[:, None]], axis=1)
+
     def predict(
         self,
         X: ArrayLike,
@@ -219,9 +227,7 @@ class Posterior:
         dtype = X.dtype
         if not return_std:
             return (flat @ self.mean.astype(dtype)).reshape(lead)
-        # W = [L⁻ᵀ | β̂]: row block X @ W holds (L⁻¹x)ᵀ in its first k columns, μ in the last.
-        linv = scipy.linalg.solve_triangular(self.chol, np.eye(k), lower=True)
-        W = np.concatenate([linv.T, self.mean[:, None]], axis=1).astype(dtype)
+        W = self._weights.astype(dtype)
         var_l = dtype.type(float(sigma_l) ** 2)
         N = flat.shape[0]
         mean = np.empty(N, dtype)

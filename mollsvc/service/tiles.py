@@ -20,6 +20,7 @@ from mollsvc.costs import from_log_cost, to_log_cost
 from mollsvc.errors import InvalidParameters
 from mollsvc.service.features import feature_layer_name
 from mollsvc.service.missions import MissionService, shift_cells
+from mollsvc.store import MissionRecord
 from tiles.cache import BlockCache
 from tiles.colormaps import rgb8
 from tiles.encode import encode_geotiff, encode_npy, encode_png_colormap, encode_png_rgba
@@ -61,23 +62,26 @@ class TileService:
                 src = self._sources[key] = CogSource(path, self.service.scenes.cache, bands)
             return src
 
-    def version(self, req: TileRequest) -> str:
-        """What the tile's content depends on besides its address."""
+    def lookup(self, req: TileRequest) -> tuple[str, MissionRecord | None]:
+        """(ETag, the mission record for mission tiles): one store query per request.
+
+        The ETag hashes the tile's address with what its content depends on: the mission's
+        feature set and model version, or the scene's creation and feature set."""
+        record = None
         if req.kind == "mission":
             record = self.service.mission(req.id)
-            return f"{record.featureset_id}:{record.version}"
-        scene = self.service.scenes.open(req.id)
-        return f"{scene.manifest.get('created')}:{scene.manifest.get('default_feature_set')}"
+            version = f"{record.featureset_id}:{record.version}"
+        else:
+            manifest = self.service.scenes.open(req.id).manifest
+            version = f"{manifest.get('created')}:{manifest.get('default_feature_set')}"
+        digest = hashlib.sha256(repr((req, version)).encode()).hexdigest()[:32]
+        return f'"{digest}"', record
 
-    def etag(self, req: TileRequest) -> str:
-        digest = hashlib.sha256(repr((req, self.version(req))).encode()).hexdigest()[:32]
-        return f'"{digest}"'
-
-    def render(self, req: TileRequest) -> TileData:
+    def render(self, req: TileRequest, record: MissionRecord | None = None) -> TileData:
         if req.fmt not in FORMATS:
             raise InvalidParameters(f"unknown tile format {req.fmt!r}; accepted: png, npy, tif")
         if req.kind == "mission":
-            return self._mission_tile(req)
+            return self._mission_tile(req, record or self.service.mission(req.id))
         return self._scene_tile(req)
 
     def _scene_tile(self, req: TileRequest) -> TileData:
@@ -98,12 +102,11 @@ class TileService:
             source = self._source(path, [names.index(req.layer)])
         return render_tile(source, grid, tms_for(req.tms, grid), req.z, req.x, req.y)
 
-    def _mission_tile(self, req: TileRequest) -> TileData:
+    def _mission_tile(self, req: TileRequest, record: MissionRecord) -> TileData:
         if req.layer not in MISSION_LAYERS:
             raise InvalidParameters(
                 f"unknown mission layer {req.layer!r}; accepted: {', '.join(MISSION_LAYERS)}"
             )
-        record = self.service.mission(req.id)
         scene = self.service.scenes.open(record.scene)
         grid = scene.grid
         model = self.service.model(record)
@@ -122,13 +125,11 @@ class TileService:
             k, rows, cols = values.shape
             valid = ~np.ma.getmaskarray(values).any(axis=0)
             flat = np.ascontiguousarray(np.moveaxis(np.ma.getdata(values), 0, -1).reshape(-1, k))
-            mu, sigma = model.predict(flat)
-            if band == 0:
-                out = from_log_cost(mu)
-            elif band == 1:
-                out = sigma
+            if band == 0:  # the mean alone: no σ_p to compute
+                out = from_log_cost(model.predict(flat, return_std=False))
             else:
-                out = (sigma < threshold).astype(np.float32)
+                sigma = model.predict(flat)[1]
+                out = sigma if band == 1 else (sigma < threshold).astype(np.float32)
             out = out.reshape(1, rows, cols).astype(np.float32)
             return np.ma.MaskedArray(out, mask=np.broadcast_to(~valid, out.shape))
 
@@ -151,11 +152,10 @@ class TileService:
         values = to_log_cost(tile.data[0]) if req.layer == "cost" else tile.data[0]
         return encode_png_colormap(values, tile.mask, req.style or req.layer)
 
-    def tile_bytes(self, req: TileRequest) -> tuple[bytes, str]:
-        """(encoded tile, its ETag), from the encoded-tile cache when it is there."""
-        etag = self.etag(req)
+    def tile_bytes(self, req: TileRequest, etag: str, record: MissionRecord | None) -> bytes:
+        """The encoded tile of `lookup`'s ETag, from the encoded-tile cache when it is there."""
 
         def make() -> np.ndarray:
-            return np.frombuffer(self.encode(req, self.render(req)), np.uint8)
+            return np.frombuffer(self.encode(req, self.render(req, record)), np.uint8)
 
-        return self.encoded.get(etag, make).tobytes(), etag
+        return self.encoded.get(etag, make).tobytes()
