@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
+import cv2
 import morecantile
 import numpy as np
 from affine import Affine
@@ -49,6 +50,8 @@ OGC_PIXEL_M = 0.00028
 MARGIN_PX = 2
 # points per edge when transforming a rectangle between CRSs
 DENSIFY = 21
+# control points per tile side for the nearest-neighbour warp
+CONTROL = 17
 # relative tolerance when comparing resolutions (they agree to float rounding when equal)
 RES_EPS = 1e-6
 
@@ -418,6 +421,8 @@ def _warp(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Masked (bands, rows, cols) `values` warped onto a `size`-px square over `bounds` in
     `crs`: (data (bands, size, size) float32, 0 where no data; mask (size, size))."""
+    if method == Resampling.nearest:
+        return _remap_nearest(values, src_transform, src_crs, bounds, crs, size)
     bands = values.shape[0]
     # warp values premultiplied by validity plus the validity itself, with no nodata: GDAL's
     # fast kernels, and value / validity renormalises the weights over valid pixels
@@ -438,6 +443,58 @@ def _warp(
     weight = warped[bands]
     mask = ~(weight >= 0.5)
     data = np.divide(warped[:bands], weight, out=np.zeros_like(warped[:bands]), where=~mask)
+    return data, mask
+
+
+@lru_cache(maxsize=8)
+def _control_weights(size: int, control: int) -> np.ndarray:
+    """(size, control) linear interpolation weights from `control` evenly spaced pixel
+    centres (the first and the last pixel's included) to every pixel of a `size`-px side."""
+    pos = np.arange(size) * (control - 1) / (size - 1)
+    k0 = np.minimum(np.floor(pos).astype(int), control - 2)
+    w = pos - k0
+    weights = np.zeros((size, control))
+    weights[np.arange(size), k0] = 1 - w
+    weights[np.arange(size), k0 + 1] = w
+    weights.flags.writeable = False
+    return weights
+
+
+def _remap_nearest(
+    values: np.ma.MaskedArray,
+    src_transform: Affine,
+    src_crs: CRS,
+    bounds: tuple[float, float, float, float],
+    crs: CRS,
+    size: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest-neighbour `_warp` without GDAL: the exact CRS transform is evaluated on a
+    CONTROL × CONTROL grid of tile pixel centres and interpolated linearly in between (as
+    GDAL's approximate transformer does; far below a pixel of error over a tile), then
+    `cv2.remap` gathers the source pixels with the GIL released (GDAL's warper holds it for
+    ~3 ms of set-up per call)."""
+    left, bottom, right, top = bounds
+    centres = np.linspace(0.5, size - 0.5, CONTROL) / size
+    gx, gy = np.meshgrid(left + centres * (right - left), top - centres * (top - bottom))
+    sx, sy = transform_xy(gx.ravel(), gy.ravel(), crs, src_crs)
+    # source pixel (r, c) covers [c, c + 1); remap's nearest rounds, so sample at col − 0.5
+    cols = ((sx - src_transform.c) / src_transform.a - 0.5).reshape(CONTROL, CONTROL)
+    rows = ((sy - src_transform.f) / src_transform.e - 0.5).reshape(CONTROL, CONTROL)
+    bad = ~(np.isfinite(cols) & np.isfinite(rows))
+    cols[bad] = rows[bad] = -1e6
+    weights = _control_weights(size, CONTROL)
+    map_x = (weights @ cols @ weights.T).astype(np.float32)
+    map_y = (weights @ rows @ weights.T).astype(np.float32)
+
+    def gather(band: np.ndarray) -> np.ndarray:
+        return cv2.remap(
+            band, map_x, map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+        )
+
+    mask = gather((~np.ma.getmaskarray(values).any(axis=0)).astype(np.uint8)) == 0
+    raw = np.ma.getdata(values).astype(np.float32, copy=False)
+    data = np.stack([gather(np.ascontiguousarray(band)) for band in raw])
+    data[:, mask] = 0
     return data, mask
 
 
