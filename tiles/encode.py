@@ -36,7 +36,14 @@ def encode_png_rgba(rgb: np.ndarray, mask: np.ndarray) -> bytes:
     red, green, blue = (rgb[0], rgb[0], rgb[0]) if rgb.shape[0] == 1 else rgb
     bgra = cv2.merge([blue, green, red, alpha])
     bgra = cv2.bitwise_and(bgra, bgra, mask=alpha)
-    ok, buf = cv2.imencode(".png", bgra, [cv2.IMWRITE_PNG_COMPRESSION, PNG_LEVEL])
+    # the SUB filter alone: about 2× faster than adaptive filtering, tiles a few % larger
+    params = [
+        cv2.IMWRITE_PNG_COMPRESSION,
+        PNG_LEVEL,
+        cv2.IMWRITE_PNG_FILTER,
+        cv2.IMWRITE_PNG_FILTER_SUB,
+    ]
+    ok, buf = cv2.imencode(".png", bgra, params)
     if not ok:
         raise RuntimeError("OpenCV could not encode the PNG")
     return buf.tobytes()
