@@ -41,6 +41,9 @@ class Settings(BaseSettings):
     # the server runs requests in parallel threads; multi-threaded BLAS on the small
     # per-tile products only contends with them (measured 4x slower per tile)
     blas_threads: int = 1
+    # threads serving blocking requests (each thread grows its own malloc arena: fewer
+    # threads keep memory flat; 2 cores are busy with far fewer than the default 40)
+    request_threads: int = 8
     zenoh: bool = False
     zenoh_listen: list[str] = ["tcp/127.0.0.1:7447"]
     zenoh_connect: list[str] = []

@@ -399,9 +399,12 @@ class MissionService:
             self._models[record.id] = (record.version, model)
         return model
 
-    def predict(self, mission_id: str, window: Window) -> Prediction:
-        """Prior cost, σ_p and confidence on a window of the scene grid (any position)."""
-        record = self.mission(mission_id)
+    def predict(
+        self, mission_id: str, window: Window, record: MissionRecord | None = None
+    ) -> Prediction:
+        """Prior cost, σ_p and confidence on a window of the scene grid (any position);
+        `record` (the mission as just read) saves a store query."""
+        record = record or self.mission(mission_id)
         scene = self.scenes.open(record.scene)
         model = self.model(record)
         return predict_window(

@@ -39,4 +39,4 @@ def prior_patch(
             f"({x:g}, {y:g}) is more than {radius_m:g} m outside scene {record.scene!r}"
         )
     window = grid.window_for_bounds(cx - radius_m, cy - radius_m, cx + radius_m, cy + radius_m)
-    return service.predict(mission_id, window), grid.window_grid(window)
+    return service.predict(mission_id, window, record), grid.window_grid(window)

@@ -31,7 +31,7 @@ def write_prediction_tif(
                 core.width,
                 core.height,
             )
-            p = service.predict(mission_id, absolute)
+            p = service.predict(mission_id, absolute, record)
             confidence = np.where(np.isnan(p.cost), np.nan, p.confident.astype(np.float32))
             w.write(core, np.stack([p.cost, p.sigma, confidence]))
     return out

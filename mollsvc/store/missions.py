@@ -8,8 +8,10 @@ WAL mode with synchronous=FULL: a commit is on disk before it is acknowledged.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
@@ -217,6 +219,10 @@ class MissionStore:
     def __init__(self, url: str) -> None:
         self.url = url
         self.engine = _engine(url)
+        # SQLite has one writer: queue this process's writers on a lock instead of letting
+        # them poll SQLite's busy handler (unfair: seconds-long waits under load);
+        # PostgreSQL locks per mission row, so its writers go straight in
+        self._writer = threading.Lock() if url.startswith("sqlite") else contextlib.nullcontext()
         schema.metadata.create_all(self.engine)
         _add_missing_columns(self.engine)
 
@@ -263,7 +269,11 @@ class MissionStore:
     @contextmanager
     def transaction(self, mission_id: str) -> Iterator[MissionTransaction]:
         """A transaction holding the mission's lock; commits when the block succeeds."""
-        with self.engine.connect().execution_options(write_lock=True) as conn, conn.begin():
+        with (
+            self._writer,
+            self.engine.connect().execution_options(write_lock=True) as conn,
+            conn.begin(),
+        ):
             query = select(schema.missions).where(schema.missions.c.id == mission_id)
             if conn.dialect.name == "postgresql":
                 query = query.with_for_update()
