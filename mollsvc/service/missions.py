@@ -12,7 +12,7 @@ import logging
 import math
 import threading
 import uuid
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -140,14 +140,15 @@ class IngestResult:
 @dataclass
 class Prediction:
     """Prior cost on a window of the scene grid: cost (rows, cols) float32 distance ratio
-    (NaN where no features), sigma (rows, cols) float32 σ_p in ln cost, confident bool."""
+    (NaN where no features), sigma (rows, cols) float32 σ_p in ln cost, confident bool,
+    mu (rows, cols) float32 the predicted ln cost."""
 
     window: Window
     cost: np.ndarray
     sigma: np.ndarray
     confident: np.ndarray
     model_version: int
-    mu: np.ndarray = field(repr=False, default=None)
+    mu: np.ndarray
 
 
 def shift_cells(offset_x: float, offset_y: float, resolution: float) -> tuple[int, int]:
