@@ -1,4 +1,7 @@
-"""Bearer-token access control: who may do what, checked by route dependencies."""
+"""Bearer-token access control: who may do what, checked by route dependencies.
+
+The checks are `async def`: trivial, they run on the event loop instead of a thread hop.
+"""
 
 from __future__ import annotations
 
@@ -19,7 +22,7 @@ class Caller:
     mission: str | None = None
 
 
-def caller(
+async def caller(
     request: Request,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
 ) -> Caller:
@@ -40,27 +43,27 @@ def caller(
 CallerDep = Annotated[Caller, Depends(caller)]
 
 
-def require_admin(who: CallerDep) -> Caller:
+async def require_admin(who: CallerDep) -> Caller:
     if who.role != "admin":
         raise HTTPException(403, f"this needs the admin role; the token's role is {who.role}")
     return who
 
 
-def require_reader(who: CallerDep) -> Caller:
+async def require_reader(who: CallerDep) -> Caller:
     """Admin or analyst: reads of scenes, jobs and all missions."""
     if who.role not in ("admin", "analyst"):
         raise HTTPException(403, f"this needs the analyst or admin role, not {who.role}")
     return who
 
 
-def require_mission_reader(mission: str, who: CallerDep) -> Caller:
+async def require_mission_reader(mission: str, who: CallerDep) -> Caller:
     """Admin, analyst, or the vehicle bound to this mission."""
     if who.role == "vehicle" and who.mission != mission:
         raise HTTPException(403, "a vehicle token reads only its own mission")
     return who
 
 
-def require_mission_writer(mission: str, who: CallerDep) -> Caller:
+async def require_mission_writer(mission: str, who: CallerDep) -> Caller:
     """Admin, or the vehicle bound to this mission (samples)."""
     if who.role == "analyst":
         raise HTTPException(403, "an analyst token cannot push samples")

@@ -1,4 +1,5 @@
-"""Shared route dependencies: the service objects held by the app."""
+"""Shared route dependencies: the service objects held by the app (`async def`: they only
+read app state, so they run on the event loop)."""
 
 from __future__ import annotations
 
@@ -12,19 +13,19 @@ from mollsvc.service.missions import MissionService
 from workers.runner import JobRunner
 
 
-def _service(request: Request) -> MissionService:
+async def _service(request: Request) -> MissionService:
     return request.app.state.service
 
 
-def _jobs(request: Request) -> JobRunner:
+async def _jobs(request: Request) -> JobRunner:
     return request.app.state.jobs
 
 
-def _settings(request: Request) -> Settings:
+async def _settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def _metrics(request: Request) -> Metrics:
+async def _metrics(request: Request) -> Metrics:
     return request.app.state.metrics
 
 

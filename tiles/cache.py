@@ -91,6 +91,16 @@ class BlockCache:
                 del self._loading[key]
             event.set()
 
+    def peek(self, key: Hashable) -> np.ndarray | None:
+        """The cached value for `key` (counted as a hit), or None without loading anything."""
+        with self._lock:
+            entry = self._entries.get(key)
+            if entry is None:
+                return None
+            self._entries.move_to_end(key)
+            self._hits += 1
+            return entry[0]
+
     def _insert(self, key: Hashable, value: np.ndarray) -> None:
         size = array_nbytes(value)
         if size > self.max_bytes:

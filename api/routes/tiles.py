@@ -10,6 +10,7 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Query, Request
+from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import Response
 
 from api.auth import Caller, require_mission_reader, require_reader
@@ -24,19 +25,26 @@ router = APIRouter(tags=["tiles"], responses=ERROR_RESPONSES)
 CACHE_CONTROL = "public, max-age=60"
 
 
-def _tiles(request: Request) -> TileService:
+async def _tiles(request: Request) -> TileService:
     return request.app.state.tiles
 
 
 TilesDep = Annotated[TileService, Depends(_tiles)]
 
 
-def _answer(request: Request, tiles: TileService, req: TileRequest) -> Response:
-    etag, record = tiles.lookup(req)
+async def _answer(request: Request, tiles: TileService, req: TileRequest) -> Response:
+    """304s and tiles already encoded are answered on the event loop; a store query or a
+    render goes to a worker thread."""
+    found = tiles.lookup(req, query=False)
+    if found is None:
+        found = await run_in_threadpool(tiles.lookup, req)
+    etag, record = found
     headers = {"ETag": etag, "Cache-Control": CACHE_CONTROL}
     if _matches(request.headers.get("if-none-match"), etag):
         return Response(status_code=304, headers=headers)
-    body = tiles.tile_bytes(req, etag, record)
+    body = tiles.cached_bytes(etag)
+    if body is None:
+        body = await run_in_threadpool(tiles.tile_bytes, req, etag, record)
     return Response(body, media_type=FORMATS[req.fmt], headers=headers)
 
 
@@ -54,7 +62,7 @@ TILE_CONTENT = {
     response_class=Response,
     responses=TILE_CONTENT,
 )
-def scene_tile(
+async def scene_tile(
     request: Request,
     scene: str,
     tms: str,
@@ -68,7 +76,8 @@ def scene_tile(
     style: Annotated[str, Query(description="colour map for features")] = "",
 ) -> Response:
     """A tile of a scene layer: imagery (RGBA PNG) or one feature (colour map)."""
-    return _answer(request, tiles, TileRequest("scene", scene, layer, tms, z, x, y, fmt, style))
+    req = TileRequest("scene", scene, layer, tms, z, x, y, fmt, style)
+    return await _answer(request, tiles, req)
 
 
 @router.get(
@@ -76,7 +85,7 @@ def scene_tile(
     response_class=Response,
     responses=TILE_CONTENT,
 )
-def mission_tile(
+async def mission_tile(
     request: Request,
     mission: str,
     tms: str,
@@ -91,7 +100,8 @@ def mission_tile(
 ) -> Response:
     """A tile of the mission's prior: cost (distance ratio; PNG on a log colour scale),
     sigma (σ_p, ln cost) or confidence (1/0)."""
-    return _answer(request, tiles, TileRequest("mission", mission, layer, tms, z, x, y, fmt, style))
+    req = TileRequest("mission", mission, layer, tms, z, x, y, fmt, style)
+    return await _answer(request, tiles, req)
 
 
 def _matches(if_none_match: str | None, etag: str) -> bool:

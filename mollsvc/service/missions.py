@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
+import time
 import uuid
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -34,6 +35,9 @@ log = logging.getLogger(__name__)
 
 MAX_BATCH_SAMPLES = 100_000
 STATS_RTOL = 1e-9
+# how long a mission record read from the store is trusted without checking its stamp
+# (seconds): bounds how late this process sees changes made by other processes
+RECORD_TTL_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -165,8 +169,8 @@ class MissionService:
         self.missions = missions
         self.featuresets = FeatureSetRegistry(scenes.data_dir)
         self._models: dict[str, tuple[int, BayesianLinearModel]] = {}
-        # the last record read of each mission, reused while its version is unchanged
-        self._records: dict[str, MissionRecord] = {}
+        # the last record read of each mission and when it was checked against the store
+        self._records: dict[str, tuple[MissionRecord, float]] = {}
         self._verified: set[str] = set()
         self._lock = threading.Lock()
 
@@ -217,16 +221,31 @@ class MissionService:
         a rebuild from the ledger (and replaced by it, with a warning, if they differ)."""
         if mission_id not in self._verified:
             self.verify(mission_id)
+        record = self.cached_mission(mission_id)
+        if record is not None:
+            return record
         with self._lock:
             cached = self._records.get(mission_id)
-        if cached is not None and (cached.version, cached.updated_at) == self.missions.stamp(
-            mission_id
-        ):
-            return cached
-        record = self.missions.get(mission_id)
+        stamp = self.missions.stamp(mission_id)
+        if cached is None or (cached[0].version, cached[0].updated_at) != stamp:
+            cached = (self.missions.get(mission_id), 0.0)
         with self._lock:
-            self._records[mission_id] = record
-        return record
+            self._records[mission_id] = (cached[0], time.monotonic())
+        return cached[0]
+
+    def cached_mission(self, mission_id: str) -> MissionRecord | None:
+        """The mission as read (or checked) less than RECORD_TTL_S ago, without a store query;
+        None otherwise. Changes made through this service are seen at once (they drop the
+        record); changes by other processes within RECORD_TTL_S."""
+        with self._lock:
+            cached = self._records.get(mission_id)
+        if cached is not None and time.monotonic() - cached[1] < RECORD_TTL_S:
+            return cached[0]
+        return None
+
+    def _forget(self, mission_id: str) -> None:
+        with self._lock:
+            self._records.pop(mission_id, None)
 
     def hyper(self, record: MissionRecord) -> Hyperparameters:
         return Hyperparameters.from_dict(record.params)
@@ -274,6 +293,7 @@ class MissionService:
                 )
                 txn.save(record.evolve(stats=rebuilt, version=record.version + 1))
         self._verified.add(mission_id)
+        self._forget(mission_id)
         return same
 
     # --- ingest ---------------------------------------------------------------------------
@@ -377,6 +397,7 @@ class MissionService:
                     n_samples=record.n_samples + n,
                 )
             )
+        self._forget(mission_id)
         return result
 
     # --- prediction -----------------------------------------------------------------------

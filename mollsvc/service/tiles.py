@@ -62,20 +62,31 @@ class TileService:
                 src = self._sources[key] = CogSource(path, self.service.scenes.cache, bands)
             return src
 
-    def lookup(self, req: TileRequest) -> tuple[str, MissionRecord | None]:
-        """(ETag, the mission record for mission tiles): one store query per request.
+    def lookup(
+        self, req: TileRequest, query: bool = True
+    ) -> tuple[str, MissionRecord | None] | None:
+        """(ETag, the mission record for mission tiles), at most one store query per request;
+        with `query=False`, None when the mission's state would need a store query (callers
+        on an event loop then ask again from a thread).
 
         The ETag hashes the tile's address with what its content depends on: the mission's
         feature set and model version, or the scene's creation and feature set."""
         record = None
         if req.kind == "mission":
-            record = self.service.mission(req.id)
+            record = self.service.mission(req.id) if query else self.service.cached_mission(req.id)
+            if record is None:
+                return None
             version = f"{record.featureset_id}:{record.version}"
         else:
             manifest = self.service.scenes.open(req.id).manifest
             version = f"{manifest.get('created')}:{manifest.get('default_feature_set')}"
         digest = hashlib.sha256(repr((req, version)).encode()).hexdigest()[:32]
         return f'"{digest}"', record
+
+    def cached_bytes(self, etag: str) -> bytes | None:
+        """The encoded tile of an ETag if the tile cache holds it."""
+        value = self.encoded.peek(etag)
+        return None if value is None else value.tobytes()
 
     def render(self, req: TileRequest, record: MissionRecord | None = None) -> TileData:
         if req.fmt not in FORMATS:
