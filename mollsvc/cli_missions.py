@@ -72,7 +72,8 @@ def read_sample_batches(path: Path, batch_size: int) -> Iterator[tuple[str, np.n
     and another log (even under the same name) is new data. With the column, each batch's
     rows must be contiguous.
     """
-    digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+    with open(path, "rb") as fh:
+        digest = hashlib.file_digest(fh, "sha256").hexdigest()[:16]
     with open(path, newline="") as fh:
         reader = csv.DictReader(fh)
         missing = [c for c in SAMPLE_COLUMNS if c not in (reader.fieldnames or [])]
