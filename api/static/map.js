@@ -21,7 +21,8 @@ async function getJSON(path) {
   return response.json();
 }
 
-const map = L.map("map", { zoomSnap: 0.5 });
+// integer zooms: tile layers ask for the zoom the map is at, and tiles exist at integers only
+const map = L.map("map", { zoomSnap: 1 });
 map.setView([0, 0], 2);
 const control = L.control.layers(null, null, { collapsed: false }).addTo(map);
 let layers = {}, current = null, version = -1, timer = null;
