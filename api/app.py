@@ -21,7 +21,8 @@ from mollsvc.service.scenes import register_sample_scene
 from mollsvc.service.tiles import TileService
 from tiles.colormaps import UnknownColormap
 from tiles.web import TileOutsideTMS, UnsupportedTMS
-from workers.runner import JobNotFound, JobRunner
+from workers.queue import JobQueue, UnknownJobKind
+from workers.records import JobNotFound
 
 log = logging.getLogger(__name__)
 
@@ -35,13 +36,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     if settings.register_sample:
         register_sample_scene(service.scenes)
-    runner = JobRunner(settings.data_dir)
+    queue = JobQueue(settings, service)
     tile_service = TileService(service, settings.tile_cache_mb * 1024 * 1024)
     metrics = Metrics({"blocks": service.scenes.cache.stats, "tiles": tile_service.encoded.stats})
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         anyio.to_thread.current_default_thread_limiter().total_tokens = settings.request_threads
+        if settings.embedded_worker:
+            queue.start_embedded()
         bridge = None
         if settings.zenoh:
             from api.zenoh_bridge import ZenohBridge
@@ -51,7 +54,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         yield
         if bridge is not None:
             bridge.stop()
-        runner.shutdown()
+        queue.stop()
 
     app = FastAPI(
         title="mollsvc",
@@ -60,7 +63,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.settings = settings
     app.state.service = service
-    app.state.jobs = runner
+    app.state.jobs = queue
     app.state.metrics = metrics
     app.state.tiles = tile_service
     for router in (
@@ -74,7 +77,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.include_router(router)
     viewer.mount_static(app)
     register_error_handlers(
-        app, {JobNotFound: 404, TileOutsideTMS: 404, UnsupportedTMS: 404, UnknownColormap: 404}
+        app,
+        {
+            JobNotFound: 404,
+            UnknownJobKind: 422,
+            TileOutsideTMS: 404,
+            UnsupportedTMS: 404,
+            UnknownColormap: 404,
+        },
     )
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
     if settings.cors_origins:

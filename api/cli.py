@@ -1,7 +1,8 @@
 """The `mollsvc` entry point: the domain's commands plus `serve` (this layer's).
 
-`mollsvc serve` runs the HTTP API with the in-process job runner on the embedded defaults
-(SQLite in the data dir, the bundled sample scene registered, zenoh off unless --zenoh).
+`mollsvc serve` runs the HTTP API with an in-process job consumer on the embedded defaults
+(SQLite in the data dir, the bundled sample scene registered, zenoh off unless --zenoh);
+with MOLLSVC_EMBEDDED_WORKER=false it only queues jobs for `mollsvc worker` processes.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from collections.abc import Sequence
 
 from mollsvc import cli as domain_cli
 from mollsvc.cli import UsageError
+from workers.cli import add_job_commands
 
 
 def is_loopback(host: str) -> bool:
@@ -72,7 +74,7 @@ def add_serve_command(
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return domain_cli.main(argv, extra=[add_serve_command])
+    return domain_cli.main(argv, extra=[add_serve_command, add_job_commands])
 
 
 if __name__ == "__main__":

@@ -10,14 +10,14 @@ from fastapi import Depends, Request
 from api.metrics import Metrics
 from api.settings import Settings
 from mollsvc.service.missions import MissionService
-from workers.runner import JobRunner
+from workers.queue import JobQueue
 
 
 async def _service(request: Request) -> MissionService:
     return request.app.state.service
 
 
-async def _jobs(request: Request) -> JobRunner:
+async def _jobs(request: Request) -> JobQueue:
     return request.app.state.jobs
 
 
@@ -30,6 +30,6 @@ async def _metrics(request: Request) -> Metrics:
 
 
 ServiceDep = Annotated[MissionService, Depends(_service)]
-JobsDep = Annotated[JobRunner, Depends(_jobs)]
+JobsDep = Annotated[JobQueue, Depends(_jobs)]
 SettingsDep = Annotated[Settings, Depends(_settings)]
 MetricsDep = Annotated[Metrics, Depends(_metrics)]

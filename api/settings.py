@@ -9,11 +9,12 @@ loopback only.
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic import BaseModel, Field
+from pydantic_settings import SettingsConfigDict
+
+from workers.settings import WorkerSettings
 
 
 class Grant(BaseModel):
@@ -21,18 +22,15 @@ class Grant(BaseModel):
     mission: str | None = None
 
 
-class Settings(BaseSettings):
-    """Every setting of the server; env var MOLLSVC_<NAME> (e.g. MOLLSVC_DATA_DIR)."""
+class Settings(WorkerSettings):
+    """Every setting of the server; env var MOLLSVC_<NAME> (e.g. MOLLSVC_DATA_DIR). The
+    storage and queue settings are those of `WorkerSettings`."""
 
     model_config = SettingsConfigDict(env_prefix="MOLLSVC_", extra="ignore")
-
-    data_dir: Path = Path("mollsvc-data")
-    database_url: str | None = None
-    cache_mb: int = 512
     host: str = "127.0.0.1"
     port: int = 8000
-    tokens: dict[str, Grant] = {}
-    cors_origins: list[str] = []
+    tokens: dict[str, Grant] = Field(default_factory=dict)
+    cors_origins: list[str] = Field(default_factory=list)
     max_body_bytes: int = 16 * 1024 * 1024
     max_patch_radius_m: float = 250.0
     max_json_patch_radius_m: float = 40.0
@@ -45,5 +43,5 @@ class Settings(BaseSettings):
     # threads keep memory flat; 2 cores are busy with far fewer than the default 40)
     request_threads: int = 8
     zenoh: bool = False
-    zenoh_listen: list[str] = ["tcp/127.0.0.1:7447"]
-    zenoh_connect: list[str] = []
+    zenoh_listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    zenoh_connect: list[str] = Field(default_factory=list)

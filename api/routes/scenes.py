@@ -14,7 +14,7 @@ from api.auth import Caller, require_admin, require_reader
 from api.deps import JobsDep, ServiceDep
 from api.errors import ERROR_RESPONSES
 from mollsvc.errors import InvalidInput, SceneExists
-from mollsvc.service.scenes import ingest, scene_summary
+from mollsvc.service.scenes import scene_summary
 from tiles.ingest import AssignedGeoref, InputRaster, plan_inputs
 from tiles.store import check_scene_name
 
@@ -86,19 +86,18 @@ def post_scene(
         shutil.rmtree(folder, ignore_errors=True)
         raise
 
-    def run(progress) -> dict:
-        try:
-            ingest(
-                service.scenes,
-                name,
-                inputs,
-                resolution=resolution,
-                crs=scene_crs,
-                assigned=assigned,
-                progress=progress,
-            )
-            return scene_summary(service.scenes, name)
-        finally:
-            shutil.rmtree(folder, ignore_errors=True)
-
-    return jobs.submit("scene-ingest", run)
+    params = {
+        "name": name,
+        "inputs": [[r.kind, str(r.path)] for r in inputs],
+        "resolution": resolution,
+        "crs": scene_crs.to_string() if scene_crs else None,
+        "assigned": None
+        if assigned is None
+        else {
+            "crs": scene_crs.to_string(),
+            "pixel_size": pixel_size,
+            "origin": [origin_x, origin_y],
+        },
+        "cleanup": str(folder),
+    }
+    return jobs.submit("scene-ingest", params)

@@ -47,7 +47,8 @@ class Hyperparameters:
     alpha: prior precision of each weight (scalar: isotropic; list: one per feature);
     sigma_l: model noise σ_l; sigma_g: perception label noise σ_g;
     max_range_m / range_bucket_m: the ledger policy (metres);
-    confidence_sigma: predictions with σ_p below this are confident.
+    confidence_sigma: predictions with σ_p below this are confident;
+    features: the names of the feature-set bands the model uses (None: all of them).
     """
 
     alpha: float | list[float] = 0.1
@@ -56,6 +57,7 @@ class Hyperparameters:
     max_range_m: float = 12.0
     range_bucket_m: float = 0.5
     confidence_sigma: float = 1.0
+    features: list[str] | None = None
 
     def __post_init__(self) -> None:
         alphas = np.atleast_1d(np.asarray(self.alpha, np.float64))
@@ -201,7 +203,15 @@ class MissionService:
                 f"scene {scene!r} has no feature stack for {fs_id or 'any feature set'}; "
                 f"available: {', '.join(self._scene_featuresets(sc)) or 'none'}"
             )
-        k = len(self.featuresets.load(fs_id).names)
+        names = self.featuresets.load(fs_id).names
+        if hyper.features is not None:
+            unknown = sorted(set(hyper.features) - set(names))
+            if unknown or not hyper.features or len(set(hyper.features)) != len(hyper.features):
+                raise InvalidParameters(
+                    f"features must be distinct names of the feature set; unknown: "
+                    f"{', '.join(unknown) or 'none'}; available: {', '.join(names)}"
+                )
+        k = len(hyper.features) if hyper.features is not None else len(names)
         alpha = hyper.alpha
         if isinstance(alpha, list) and len(alpha) != k:
             raise InvalidParameters(f"alpha has {len(alpha)} values; the feature set has {k}")
@@ -253,32 +263,80 @@ class MissionService:
     def featureset(self, record: MissionRecord) -> FeatureSet:
         return self.featuresets.load(record.featureset_id)
 
+    def feature_names(self, record: MissionRecord) -> list[str]:
+        """The names of the features the mission's model uses, in weight order."""
+        return self.hyper(record).features or list(self.featureset(record).names)
+
+    def bands(self, record: MissionRecord) -> np.ndarray | None:
+        """Indices of the mission's features among the stack's bands (None: all)."""
+        used = self.hyper(record).features
+        if used is None:
+            return None
+        names = list(self.featureset(record).names)
+        return np.array([names.index(n) for n in used], np.int64)
+
     def _scene_featuresets(self, scene: Scene) -> list[str]:
         return [ly.source for ly in scene.layers.values() if ly.kind == "features" and ly.source]
 
     # --- features of cells ----------------------------------------------------------------
 
     def cell_features(
-        self, scene: Scene, featureset_id: str, cells: np.ndarray, offset: tuple[float, float]
+        self,
+        scene: Scene,
+        featureset_id: str,
+        cells: np.ndarray,
+        offset: tuple[float, float],
+        bands: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Features (m, k) float64 of vehicle-frame cells under `offset`, and validity (m,)."""
+        """Features (m, k) float64 of vehicle-frame cells under `offset` (only `bands`, if
+        given), and validity (m,)."""
         reader = scene.reader(feature_layer_name(featureset_id))
         rows, cols = np.divmod(np.asarray(cells, np.int64), scene.grid.width)
         d_row, d_col = shift_cells(*offset, scene.grid.resolution)
         values = reader.gather(rows + d_row, cols + d_col)
         valid = ~np.ma.getmaskarray(values).any(axis=1)
-        return np.ma.getdata(values).astype(np.float64), valid
+        X = np.ma.getdata(values).astype(np.float64)
+        return (X if bands is None else X[:, bands]), valid
 
-    def rebuild_stats(self, record: MissionRecord, rows: CellExamples) -> SufficientStats:
-        """Statistics recomputed from ledger rows (all of the mission's, in cell order)."""
+    def rebuild_stats(
+        self,
+        record: MissionRecord,
+        rows: CellExamples,
+        offset: tuple[float, float] | None = None,
+    ) -> SufficientStats:
+        """Statistics recomputed from ledger rows (all of the mission's, in cell order)
+        under the mission's offset (or `offset`); cells with no features there are left
+        out (their rows stay in the ledger)."""
         stats = SufficientStats.zeros(record.stats.k)
         if len(rows):
             scene = self.scenes.open(record.scene)
-            X, _ = self.cell_features(
-                scene, record.featureset_id, rows.cells, (record.offset_x, record.offset_y)
+            X, valid = self.cell_features(
+                scene,
+                record.featureset_id,
+                rows.cells,
+                offset or (record.offset_x, record.offset_y),
+                self.bands(record),
             )
-            stats.learn(X, rows.y)
+            if valid.any():
+                stats.learn(X[valid], rows.y[valid])
         return stats
+
+    def apply_offset(self, mission_id: str, offset_x: float, offset_y: float) -> dict:
+        """Set the mission's alignment offset (east, north metres) and relearn its whole
+        ledger under it in one transaction (a new model version). Returns the summary."""
+        for name, v in (("offset_x", offset_x), ("offset_y", offset_y)):
+            if not math.isfinite(v) or abs(v) > 1000:
+                raise InvalidParameters(f"{name} must be a finite offset within ±1000 m")
+        with self.missions.transaction(mission_id) as txn:
+            record = txn.record
+            stats = self.rebuild_stats(record, txn.all_rows(), (offset_x, offset_y))
+            txn.save(
+                record.evolve(
+                    stats=stats, offset_x=offset_x, offset_y=offset_y, version=record.version + 1
+                )
+            )
+        self._forget(mission_id)
+        return self.summary(mission_id)
 
     def verify(self, mission_id: str) -> bool:
         """True if the stored statistics equal a rebuild from the ledger; else fix them."""
@@ -355,7 +413,11 @@ class MissionService:
                 return IngestResult(**{**previous, "duplicate": True})
             record = txn.record
             X, has_features = self.cell_features(
-                scene, record.featureset_id, cells, (record.offset_x, record.offset_y)
+                scene,
+                record.featureset_id,
+                cells,
+                (record.offset_x, record.offset_y),
+                self.bands(record),
             )
             # cells whose imagery (under the offset) has no features cannot be learned
             rejected["outside_scene"] += int((~has_features).sum())
@@ -437,6 +499,7 @@ class MissionService:
             (record.offset_x, record.offset_y),
             self.hyper(record).confidence_sigma,
             record.version,
+            self.bands(record),
         )
 
     # --- what the vehicle did (GeoJSON, lon/lat WGS84 per RFC 7946) -----------------------
@@ -492,7 +555,6 @@ class MissionService:
     def summary(self, mission_id: str) -> dict:
         record = self.mission(mission_id)
         model = self.model(record)
-        fs = self.featureset(record)
         post = model.posterior()
         return {
             "id": record.id,
@@ -505,7 +567,7 @@ class MissionService:
             "samples_received": record.n_samples,
             "examples": round(record.stats.n),
             "log_evidence": model.log_evidence() if record.stats.n > 0 else 0.0,
-            "weights": dict(zip(fs.names, post.mean.tolist(), strict=True)),
+            "weights": dict(zip(self.feature_names(record), post.mean.tolist(), strict=True)),
             "created_at": record.created_at,
             "updated_at": record.updated_at,
         }
@@ -516,7 +578,7 @@ class MissionService:
         if record.stats.n < 2:
             raise InvalidParameters("feature selection needs at least 2 learned examples")
         result = ard(record.stats)
-        names = self.featureset(record).names
+        names = self.feature_names(record)
         return result, [names[i] for i in result.indices]
 
     def snapshot(self, mission_id: str) -> str:
@@ -525,6 +587,8 @@ class MissionService:
         model = self.model(record)
         post = model.posterior()
         snapshot_id = f"s{uuid.uuid4().hex[:12]}"
+        bands = self.bands(record)
+        n_bands = len(self.featureset(record).names)
         self.missions.save_snapshot(
             snapshot_id,
             record.id,
@@ -535,6 +599,7 @@ class MissionService:
                 "chol": post.chol,
                 "sigma_l": np.float64(model.sigma_l),
                 "confidence_sigma": np.float64(self.hyper(record).confidence_sigma),
+                "bands": np.arange(n_bands) if bands is None else bands,
             },
         )
         return snapshot_id
@@ -557,6 +622,7 @@ class MissionService:
             (0.0, 0.0),
             float(arrays["confidence_sigma"]),
             meta["version"],
+            arrays.get("bands"),
         )
 
 
@@ -578,11 +644,15 @@ def predict_window(
     offset: tuple[float, float],
     confidence_sigma: float,
     version: int,
+    bands: np.ndarray | None = None,
 ) -> Prediction:
-    """Prediction on `window` of the scene grid, features read through the paging cache."""
+    """Prediction on `window` of the scene grid, features read through the paging cache;
+    `bands`: the indices of the stack bands the model uses (None: all)."""
     d_row, d_col = shift_cells(*offset, scene.grid.resolution)
     shifted = Window(window.col_off + d_col, window.row_off + d_row, window.width, window.height)
     values = scene.reader(feature_layer_name(featureset_id)).read_values(shifted)
+    if bands is not None:
+        values = values[bands]
     valid = ~np.ma.getmaskarray(values).any(axis=0)
     k, rows, cols = values.shape
     X = np.ascontiguousarray(np.moveaxis(np.ma.getdata(values), 0, -1).reshape(-1, k))

@@ -218,7 +218,7 @@ class MissionStore:
 
     def __init__(self, url: str) -> None:
         self.url = url
-        self.engine = _engine(url)
+        self.engine = engine_for(url)
         # SQLite has one writer: queue this process's writers on a lock instead of letting
         # them poll SQLite's busy handler (unfair: seconds-long waits under load);
         # PostgreSQL locks per mission row, so its writers go straight in
@@ -384,7 +384,9 @@ def _add_missing_columns(engine: Engine) -> None:
                     )
 
 
-def _engine(url: str) -> Engine:
+def engine_for(url: str) -> Engine:
+    """An engine for an SQLAlchemy URL: SQLite in WAL mode with BEGIN IMMEDIATE for writers
+    (execution option write_lock=True), or PostgreSQL through psycopg 3."""
     if url.startswith("sqlite"):
         engine = create_engine(url, connect_args={"timeout": 60})
 

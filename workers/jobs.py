@@ -1,0 +1,226 @@
+"""The job kinds: what each job does, as calls into the service layer.
+
+A kind either runs whole (`run`) or fans out: `plan` returns one parameter dict per chunk,
+`chunk` computes one (returning bytes stored with it) on any worker, and `finish` combines
+every chunk's bytes into the result. `validate` checks and normalises parameters when the
+job is submitted, so bad input is refused before anything is queued. Results are JSON;
+files a job writes go to its folder (DATA_DIR/jobs/<id>/) and are listed in the result's
+`files` (name → media type), downloadable at `GET /jobs/{id}/files/{name}`.
+
+Every function is idempotent: a re-run after a worker died overwrites what the dead run
+left behind and produces the same result.
+"""
+
+from __future__ import annotations
+
+import io
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from rasterio.crs import CRS
+from rasterio.windows import Window
+
+from mollsvc.errors import InvalidParameters
+from mollsvc.service.exports import assemble_costmap, plan_bands, predict_band
+from mollsvc.service.missions import Hyperparameters, MissionService
+from mollsvc.service.scenes import ingest, scene_summary
+from tiles.ingest import AssignedGeoref, InputRaster
+
+Progress = Callable[[float, str], None]
+
+
+@dataclass(frozen=True)
+class JobContext:
+    """What a job runs with: the service layer, its id, its file folder, its run count."""
+
+    service: MissionService
+    job_id: str | None
+    folder: Path | None
+    attempt: int = 1
+
+    def files(self) -> Path:
+        """The job's folder, created on first use."""
+        assert self.folder is not None
+        self.folder.mkdir(parents=True, exist_ok=True)
+        return self.folder
+
+
+@dataclass(frozen=True)
+class JobKind:
+    name: str
+    run: Callable[[JobContext, dict, Progress], object] | None = None
+    plan: Callable[[JobContext, dict, Progress], list[dict]] | None = None
+    chunk: Callable[[JobContext, dict, dict, Progress], bytes] | None = None
+    finish: Callable[[JobContext, dict, list[bytes], Progress], object] | None = None
+    validate: Callable[[JobContext, dict], dict] | None = None
+
+
+def npz_bytes(**arrays: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+def npz_arrays(blob: bytes) -> dict[str, np.ndarray]:
+    with np.load(io.BytesIO(blob)) as z:
+        return {k: z[k] for k in z.files}
+
+
+# --- probe: a job that only sleeps (checks a deployment's queue end to end) -----------------
+
+
+def _probe_validate(ctx: JobContext, params: dict) -> dict:
+    seconds = params.get("seconds", 1.0)
+    if not isinstance(seconds, int | float) or not 0 <= seconds <= 3600:
+        raise InvalidParameters("seconds must be a number in [0, 3600]")
+    return {"seconds": float(seconds)}
+
+
+def _probe_run(ctx: JobContext, params: dict, progress: Progress) -> dict:
+    start = time.monotonic()
+    while (elapsed := time.monotonic() - start) < params["seconds"]:
+        progress(elapsed / max(params["seconds"], 1e-9), f"slept {elapsed:.1f} s")
+        time.sleep(min(0.1, params["seconds"] - elapsed))
+    return {"slept_s": params["seconds"], "attempt": ctx.attempt}
+
+
+# --- scene ingest ---------------------------------------------------------------------------
+
+
+def _ingest_run(ctx: JobContext, params: dict, progress: Progress) -> dict:
+    scenes = ctx.service.scenes
+    name = params["name"]
+    if ctx.attempt > 1 and scenes.exists(name):
+        # an earlier run completed the scene and died before recording it
+        return scene_summary(scenes, name)
+    assigned = None
+    if params.get("assigned"):
+        a = params["assigned"]
+        assigned = AssignedGeoref(
+            CRS.from_user_input(a["crs"]), a["pixel_size"], tuple(a["origin"])
+        )
+    inputs = [InputRaster(kind, Path(path)) for kind, path in params["inputs"]]
+    try:
+        ingest(
+            scenes,
+            name,
+            inputs,
+            resolution=params.get("resolution"),
+            crs=CRS.from_user_input(params["crs"]) if params.get("crs") else None,
+            assigned=assigned,
+            progress=progress,
+        )
+    finally:
+        if params.get("cleanup"):
+            shutil.rmtree(params["cleanup"], ignore_errors=True)
+    return scene_summary(scenes, name)
+
+
+# --- whole-scene cost map -------------------------------------------------------------------
+
+
+def _costmap_validate(ctx: JobContext, params: dict) -> dict:
+    record = ctx.service.mission(params["mission"])
+    band_rows = int(params.get("band_rows", 2048))
+    if band_rows < 512:
+        raise InvalidParameters("band_rows must be at least 512")
+    return {"mission": record.id, "band_rows": band_rows}
+
+
+def _costmap_plan(ctx: JobContext, params: dict, progress: Progress) -> list[dict]:
+    record = ctx.service.mission(params["mission"])
+    grid = ctx.service.scenes.open(record.scene).grid
+    bands = plan_bands(grid.height, grid.width, params["band_rows"])
+    return [{"row_off": int(b.row_off), "rows": int(b.height)} for b in bands]
+
+
+def _band(ctx: JobContext, params: dict, chunk: dict) -> Window:
+    record = ctx.service.mission(params["mission"])
+    width = ctx.service.scenes.open(record.scene).grid.width
+    return Window(0, chunk["row_off"], width, chunk["rows"])
+
+
+def _costmap_chunk(ctx: JobContext, params: dict, chunk: dict, progress: Progress) -> bytes:
+    part = ctx.files() / "parts" / f"{chunk['row_off']}.npy"
+    part.parent.mkdir(exist_ok=True)
+    data = predict_band(ctx.service, params["mission"], _band(ctx, params, chunk))
+    tmp = part.with_suffix(".tmp.npy")
+    np.save(tmp, data)
+    tmp.replace(part)
+    return part.name.encode()
+
+
+def _costmap_finish(ctx: JobContext, params: dict, payloads: list[bytes], progress: Progress):
+    plan = _costmap_plan(ctx, params, progress)
+    parts = [
+        (_band(ctx, params, chunk), ctx.files() / "parts" / name.decode())
+        for chunk, name in zip(plan, payloads, strict=True)
+    ]
+    progress(0.96, "writing the COG")
+    out = assemble_costmap(ctx.service, params["mission"], parts, ctx.files() / "costmap.tif")
+    shutil.rmtree(ctx.files() / "parts", ignore_errors=True)
+    record = ctx.service.mission(params["mission"])
+    return {
+        "mission": record.id,
+        "model_version": record.version,
+        "bands": ["cost", "sigma", "confidence"],
+        "bytes": out.stat().st_size,
+        "files": {"costmap.tif": "image/tiff; application=geotiff; profile=cloud-optimized"},
+    }
+
+
+# --- feature selection (ARD) ----------------------------------------------------------------
+
+
+def _selection_validate(ctx: JobContext, params: dict) -> dict:
+    record = ctx.service.mission(params["mission"])
+    return {"mission": record.id, "create_mission": bool(params.get("create_mission", False))}
+
+
+def _selection_run(ctx: JobContext, params: dict, progress: Progress) -> dict:
+    service = ctx.service
+    progress(0.1, "running ARD")
+    result, kept = service.feature_selection(params["mission"])
+    record = service.mission(params["mission"])
+    names = service.feature_names(record)
+    out = {
+        "mission": record.id,
+        "model_version": record.version,
+        "kept": kept,
+        "dropped": [n for n in names if n not in kept],
+        "alpha": dict(zip(names, np.round(result.alpha, 6).tolist(), strict=True)),
+        "noise_var": result.noise_var,
+        "iterations": result.n_iter,
+        "created_mission": None,
+    }
+    if params["create_mission"]:
+        hyper = service.hyper(record)
+        kept_alpha = hyper.alpha
+        if isinstance(kept_alpha, list):
+            kept_alpha = [a for n, a in zip(names, kept_alpha, strict=True) if n in kept]
+        new_hyper = Hyperparameters(**{**hyper.to_dict(), "features": kept, "alpha": kept_alpha})
+        out["created_mission"] = service.create_mission(
+            record.scene, new_hyper, record.featureset_id
+        ).id
+    return out
+
+
+KINDS: dict[str, JobKind] = {
+    k.name: k
+    for k in (
+        JobKind("probe", run=_probe_run, validate=_probe_validate),
+        JobKind("scene-ingest", run=_ingest_run),
+        JobKind(
+            "costmap-export",
+            plan=_costmap_plan,
+            chunk=_costmap_chunk,
+            finish=_costmap_finish,
+            validate=_costmap_validate,
+        ),
+        JobKind("feature-selection", run=_selection_run, validate=_selection_validate),
+    )
+}
