@@ -42,8 +42,9 @@ class UnknownJobKind(MollsvcError):
     """A job kind that is not registered."""
 
 
-def build_huey(settings: WorkerSettings, name: str = "mollsvc"):
+def build_huey(settings: WorkerSettings):
     """Huey on Redis when `queue_url` is set, else on SQLite DATA_DIR/queue.db."""
+    name = settings.queue_name
     if settings.queue_url:
         return RedisHuey(name, url=settings.queue_url, results=False, blocking=True)
     Path(settings.data_dir).mkdir(parents=True, exist_ok=True)
@@ -64,7 +65,6 @@ class JobQueue:
         self,
         settings: WorkerSettings,
         service: MissionService | None = None,
-        queue_name: str = "mollsvc",
     ) -> None:
         self.settings = settings
         self.service = service or MissionService.open(
@@ -72,7 +72,7 @@ class JobQueue:
         )
         self.store = JobStore(self.service.missions.url, self.service.missions.engine)
         self.files_root = Path(settings.data_dir) / "jobs"
-        self.huey = build_huey(settings, queue_name)
+        self.huey = build_huey(settings)
         self._run_job = self.huey.task(name="run_job")(self._task_job)
         self._run_chunk = self.huey.task(name="run_chunk")(self._task_chunk)
         self._finish_job = self.huey.task(name="finish_job")(self._task_finish)
