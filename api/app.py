@@ -13,7 +13,7 @@ from threadpoolctl import threadpool_limits
 
 from api.errors import register_error_handlers
 from api.metrics import BodyLimitMiddleware, LatencyMiddleware, Metrics
-from api.routes import health, jobs, missions, scenes, tiles, viewer
+from api.routes import analysis, health, jobs, missions, scenes, tiles, viewer
 from api.routes.missions import SamplesIn
 from api.settings import Settings
 from mollsvc.service.missions import MissionService
@@ -72,6 +72,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         missions.router,
         tiles.router,
         jobs.router,
+        analysis.router,
         viewer.router,
     ):
         app.include_router(router)

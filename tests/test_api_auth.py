@@ -42,13 +42,29 @@ ROUTES = {
     "read scene": ("get", "/scenes/dubai-sample", {}),
     "metrics": ("get", "/metrics", {}),
     "health": ("get", "/healthz", {}),
+    "start export job": ("post", "/missions/{m}/exports/costmap", {"json": {}}),
+    "apply offset": (
+        "post",
+        "/missions/{m}/alignment/apply",
+        {"json": {"offset_x": 0.0, "offset_y": 0.0}},
+    ),
+    "list jobs": ("get", "/jobs", {}),
 }
 
 # who → route → allowed
 ALLOWED = {
     None: {"health"},
     ADMIN: set(ROUTES),
-    ANALYST: {"read mission", "read prior", "list scenes", "read scene", "metrics", "health"},
+    ANALYST: {
+        "read mission",
+        "read prior",
+        "list scenes",
+        "read scene",
+        "metrics",
+        "health",
+        "start export job",
+        "list jobs",
+    },
     VEHICLE: {"push samples", "read mission", "read prior", "health"},
     OTHER_VEHICLE: {"health"},
 }
