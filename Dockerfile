@@ -33,7 +33,9 @@ WORKDIR /data
 VOLUME /data
 
 # Without MOLLSVC_TOKENS the server refuses 0.0.0.0 and says so: tokens are required.
+# numba caches compiled planner kernels beside the source, which this user cannot write
 ENV MOLLSVC_DATA_DIR=/data \
+    NUMBA_CACHE_DIR=/tmp/numba-cache \
     MOLLSVC_HOST=0.0.0.0 \
     MOLLSVC_PORT=8000
 EXPOSE 8000
