@@ -125,6 +125,52 @@ def _cmd_export_costmap(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_route(args: argparse.Namespace) -> int:
+    from mollsvc.service.routes import store_cost_raster
+
+    try:
+        waypoints = json.loads(Path(args.waypoints).read_text())
+    except (OSError, ValueError) as exc:
+        raise UsageError(f"cannot read waypoints {args.waypoints}: {exc}") from None
+    params = {
+        "waypoints": waypoints,
+        "crs": args.crs,
+        "risk": args.risk,
+        "default_cost": args.default_cost,
+        "connectivity": args.connectivity,
+        "margin_m": args.margin,
+    }
+    if (args.mission is None) == (args.cost_tif is None):
+        raise UsageError("give exactly one of --mission or --cost-tif")
+    if args.mission:
+        params["mission"] = args.mission
+    else:
+        queue = _queue(args)
+        params["cost_raster"] = store_cost_raster(queue.service, Path(args.cost_tif))["id"]
+    result = run_job(args, "routes", params)
+    if not result:
+        return 0
+    if args.out:
+        collection = {k: v for k, v in result.items() if k != "job"}
+        Path(args.out).write_text(json.dumps(collection))
+    if args.json:
+        _print(result, True)
+        return 0
+    for f in result["features"]:
+        p = f["properties"]
+        where = f"route {p['route']} leg {p['leg']}"
+        if f["geometry"] is None:
+            print(f"{where}: {p['error']}")
+        else:
+            print(
+                f"{where}: cost {p['cost']:.1f}, {p['length_m']:.1f} m, "
+                f"{p['time_s']:.0f} s, {p['cells']} cells"
+            )
+    t = result["properties"]
+    print(f"total: cost {t['cost']:.1f}, {t['length_m']:.1f} m, {t['time_s']:.0f} s")
+    return 0
+
+
 def _cmd_select_features(args: argparse.Namespace) -> int:
     params = {"mission": args.mission, "create_mission": args.create_mission}
     _print(run_job(args, "feature-selection", params), args.json)
@@ -171,6 +217,26 @@ def add_job_commands(commands: argparse._SubParsersAction, common: argparse.Argu
     p.add_argument("mission")
     p.add_argument("--out", type=Path, help="move the COG here")
     p.set_defaults(func=_cmd_export_costmap)
+
+    p = commands.add_parser(
+        "route", parents=[waits], help="least-cost legs between waypoints (GeoJSON out)"
+    )
+    p.add_argument(
+        "--waypoints",
+        required=True,
+        help="GeoJSON file (lon/lat LineString/MultiPoint/Points, one route per feature), or "
+        'JSON {"coordinates": [[x, y], …]} in --crs',
+    )
+    p.add_argument("--crs", help="CRS of non-GeoJSON waypoints (default: the cost grid's)")
+    source = p.add_mutually_exclusive_group()
+    source.add_argument("--mission", help="plan on this mission's prior cost")
+    source.add_argument("--cost-tif", help="plan on this single-band cost GeoTIFF")
+    p.add_argument("--risk", type=float, default=0.0, help="z: plan on exp(μ + zσ_p)")
+    p.add_argument("--default-cost", type=float, default=1000.0, help="cost where not confident")
+    p.add_argument("--connectivity", type=int, choices=[8, 16], default=8)
+    p.add_argument("--margin", type=float, default=100.0, help="first crop margin (m)")
+    p.add_argument("--out", type=Path, help="write the FeatureCollection here")
+    p.set_defaults(func=_cmd_route)
 
     p = commands.add_parser(
         "select-features", parents=[waits], help="ARD feature selection on a mission"

@@ -14,6 +14,7 @@ left behind and produces the same result.
 from __future__ import annotations
 
 import io
+import json
 import shutil
 import time
 from collections.abc import Callable
@@ -27,6 +28,15 @@ from rasterio.windows import Window
 from mollsvc.errors import InvalidParameters
 from mollsvc.service.exports import assemble_costmap, plan_bands, predict_band
 from mollsvc.service.missions import Hyperparameters, MissionService
+from mollsvc.service.routes import (
+    CostSource,
+    CostSpec,
+    collect,
+    cost_leg,
+    cost_to_go_tif,
+    legs_of,
+    parse_routes,
+)
 from mollsvc.service.scenes import ingest, scene_summary
 from tiles.ingest import AssignedGeoref, InputRaster
 
@@ -209,6 +219,57 @@ def _selection_run(ctx: JobContext, params: dict, progress: Progress) -> dict:
     return out
 
 
+# --- route costing (one chunk per leg) -----------------------------------------------------
+
+
+def _spec(params: dict) -> CostSpec:
+    return CostSpec(**params["cost"])
+
+
+def _routes_validate(ctx: JobContext, params: dict) -> dict:
+    spec = CostSpec(**{k: v for k, v in params.items() if k in CostSpec.__dataclass_fields__})
+    source = CostSource(ctx.service, spec)
+    routes = parse_routes(params.get("waypoints"), params.get("crs"), source.grid)
+    legs = legs_of(routes, source.grid)
+    margin = float(params.get("margin_m", 100.0))
+    if not 0 < margin <= 10_000:
+        raise InvalidParameters("margin_m must be in (0, 10000] m")
+    return {
+        "cost": {**spec.__dict__},
+        "legs": legs,
+        "margin_m": margin,
+        "cost_to_go": bool(params.get("cost_to_go", False)),
+        "model_version": source.version,
+    }
+
+
+def _routes_plan(ctx: JobContext, params: dict, progress: Progress) -> list[dict]:
+    return params["legs"]
+
+
+def _routes_chunk(ctx: JobContext, params: dict, leg: dict, progress: Progress) -> bytes:
+    source = CostSource(ctx.service, _spec(params))
+    feature, _ = cost_leg(source, leg, params["margin_m"])
+    if params["cost_to_go"] and feature["geometry"] is not None:
+        name = _cost_to_go_name(leg)
+        (ctx.files() / name).write_bytes(cost_to_go_tif(source, leg, feature["properties"]["crop"]))
+        feature["properties"]["cost_to_go"] = name
+    return json.dumps(feature).encode()
+
+
+def _cost_to_go_name(leg: dict) -> str:
+    return f"cost_to_go-{leg['route']}-{leg['leg']}.tif"
+
+
+def _routes_finish(ctx: JobContext, params: dict, payloads: list[bytes], progress: Progress):
+    features = [json.loads(p) for p in payloads]
+    result = collect(features, _spec(params), params["model_version"])
+    names = [f["properties"]["cost_to_go"] for f in features if "cost_to_go" in f["properties"]]
+    if names:
+        result["files"] = {n: "image/tiff; application=geotiff" for n in names}
+    return result
+
+
 KINDS: dict[str, JobKind] = {
     k.name: k
     for k in (
@@ -222,5 +283,12 @@ KINDS: dict[str, JobKind] = {
             validate=_costmap_validate,
         ),
         JobKind("feature-selection", run=_selection_run, validate=_selection_validate),
+        JobKind(
+            "routes",
+            plan=_routes_plan,
+            chunk=_routes_chunk,
+            finish=_routes_finish,
+            validate=_routes_validate,
+        ),
     )
 }

@@ -1,18 +1,23 @@
 """Long work on missions as jobs (202 + the job record; poll `GET /jobs/{id}`):
-alignment search, cost-map export, feature selection, route costing; and applying an
-alignment offset (immediate: relearns the ledger, returns the mission)."""
+alignment search, cost-map export, feature selection, route costing; applying an
+alignment offset (immediate: relearns the ledger, returns the mission); uploading cost
+rasters to cost routes on."""
 
 from __future__ import annotations
 
+import shutil
+import tempfile
+from pathlib import Path
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Depends, HTTPException
+from fastapi import APIRouter, Depends, HTTPException, UploadFile
 from pydantic import BaseModel, Field
 
-from api.auth import Caller, require_admin, require_reader
+from api.auth import Caller, caller, require_admin, require_reader
 from api.deps import JobsDep, ServiceDep
 from api.errors import ERROR_RESPONSES
 from mollsvc.errors import InvalidParameters
+from mollsvc.service.routes import store_cost_raster
 
 router = APIRouter(tags=["jobs"], responses=ERROR_RESPONSES)
 
@@ -41,6 +46,24 @@ class ExportIn(BaseModel):
 
 class SelectionIn(BaseModel):
     create_mission: bool = False
+
+
+class RoutesIn(BaseModel):
+    """Waypoints: GeoJSON in lon/lat (a LineString or MultiPoint, a Feature, or a
+    FeatureCollection with one route per feature; Points = one route in order), or
+    {"coordinates": [[x, y], …]} / {"routes": [[[x, y], …], …]} in `crs` (default: the
+    cost grid's). Costs: a mission's prior (risk z plans on exp(μ + zσ_p); default_cost
+    where not confident) or an uploaded cost raster (`POST /cost-rasters`)."""
+
+    waypoints: dict
+    crs: str | None = None
+    mission: str | None = None
+    cost_raster: str | None = None
+    risk: float = Field(0.0, ge=-5, le=5)
+    default_cost: float = Field(1000.0, gt=0)
+    connectivity: Literal[8, 16] = 8
+    margin_m: float = Field(100.0, gt=0, le=10_000)
+    cost_to_go: bool = False
 
 
 @router.post("/missions/{mission}/alignment", status_code=202)
@@ -77,6 +100,35 @@ def post_alignment_apply(
     else:
         raise InvalidParameters("give offset_x and offset_y (metres), or job")
     return service.apply_offset(mission, float(offset[0]), float(offset[1]))
+
+
+@router.post("/routes", status_code=202)
+def post_routes(
+    body: RoutesIn,
+    jobs: JobsDep,
+    who: Annotated[Caller, Depends(caller)],
+) -> dict:
+    """Cost routes a priori: one least-cost leg between consecutive waypoints (legs run in
+    parallel on the workers). Result: a GeoJSON FeatureCollection, one LineString per leg
+    with cost, length_m and time_s, and totals; with cost_to_go, each leg's accumulated
+    cost from its start over its planning crop as a GeoTIFF (`files`)."""
+    if who.role == "vehicle" and body.mission != who.mission:
+        raise HTTPException(403, "a vehicle token costs routes on its own mission only")
+    return jobs.submit("routes", body.model_dump())
+
+
+@router.post("/cost-rasters", status_code=201)
+def post_cost_raster(
+    service: ServiceDep,
+    _: Annotated[Caller, Depends(require_reader)],
+    cost: UploadFile,
+) -> dict:
+    """Upload a single-band cost GeoTIFF (projected CRS, square cells; nodata, NaN and
+    values ≤ 0 impassable) to cost routes on; returns its id."""
+    with tempfile.NamedTemporaryFile(suffix=".tif") as tmp:
+        shutil.copyfileobj(cost.file, tmp)
+        tmp.flush()
+        return store_cost_raster(service, Path(tmp.name))
 
 
 @router.post("/missions/{mission}/exports/costmap", status_code=202)
