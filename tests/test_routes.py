@@ -91,7 +91,7 @@ def test_route_on_a_cost_raster_equals_mcp_geometric(client, grid, cost_tif, con
         "waypoints": {"coordinates": [centre(grid, *rc) for rc in ROUTE_CELLS]},
         "cost_raster": raster.json()["id"],
         "connectivity": connectivity,
-        "margin_m": 20.0,  # small first crops: most legs must grow theirs
+        "margin_m": 20.0,
     }
     r = client.post("/routes", json=body)
     assert r.status_code == 202, r.text
@@ -105,7 +105,10 @@ def test_route_on_a_cost_raster_equals_mcp_geometric(client, grid, cost_tif, con
         assert feature["properties"]["cost"] == pytest.approx(want, rel=1e-9)
         lon, lat = np.array(feature["geometry"]["coordinates"]).T
         assert np.all((lon >= -180) & (lon <= 180) & (lat >= -90) & (lat <= 90))
-    assert max(f["properties"]["crops_tried"] for f in features) > 1
+    for i, feature in enumerate(features):  # planned on crops holding both endpoints
+        row0, col0, rows, cols = feature["properties"]["crop"]
+        for r, c in ROUTE_CELLS[i : i + 2]:
+            assert row0 <= r < row0 + rows and col0 <= c < col0 + cols
     total = result["properties"]
     assert total["cost"] == pytest.approx(sum(f["properties"]["cost"] for f in features))
     assert total["time_s"] > total["length_m"] / 5.0  # never faster than the road speed

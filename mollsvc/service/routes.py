@@ -219,8 +219,9 @@ def legs_of(routes: list[np.ndarray], grid: GridSpec) -> list[dict]:
 def cost_leg(
     source: CostSource, leg: dict, margin_m: float = DEFAULT_MARGIN_M
 ) -> tuple[dict, np.ndarray | None]:
-    """Plan one leg on crops of the source around its endpoints (`margin_m` first), grown
-    until the crop's answer is provably the whole grid's (`plan_leg`). Returns the leg's
+    """Plan one leg on crops of the source around its endpoints (a margin of `margin_m`,
+    or half the leg's length if more), grown until the crop's answer is provably the whole
+    grid's (`plan_leg`). Returns the leg's
     GeoJSON Feature and its path cells (n, 2) (None if there is no path)."""
     grid = source.grid
     res = grid.resolution
@@ -234,7 +235,7 @@ def cost_leg(
             read,
             tuple(leg["start"]),
             tuple(leg["goal"]),
-            max(8, int(margin_m / res)),
+            _first_margin(leg, margin_m / res),
             shape=(grid.height, grid.width),
             connectivity=source.spec.connectivity,
             resolution=res,
@@ -267,6 +268,13 @@ def cost_leg(
         },
     }
     return feature, cells
+
+
+def _first_margin(leg: dict, margin_cells: float) -> int:
+    """The first crop's margin (cells): `margin_cells`, at least half the leg's length —
+    about what a crop needs before its answer can be proven global (fewer re-plans)."""
+    length = math.hypot(leg["goal"][0] - leg["start"][0], leg["goal"][1] - leg["start"][1])
+    return max(8, int(margin_cells), int(0.5 * length))
 
 
 def cost_to_go_tif(source: CostSource, leg: dict, crop: list[int]) -> bytes:
