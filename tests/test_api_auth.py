@@ -49,7 +49,15 @@ ROUTES = {
         {"json": {"offset_x": 0.0, "offset_y": 0.0}},
     ),
     "list jobs": ("get", "/jobs", {}),
+    # allowed, these reach validation: the mission has no examples, the waypoints are bad
+    "start alignment job": ("post", "/missions/{m}/alignment", {"json": {}}),
+    "start route job": (
+        "post",
+        "/routes",
+        {"json": {"mission": "{m}", "waypoints": {"coordinates": [[0, 0]]}}},
+    ),
 }
+ALLOWED_STATUS = {"start alignment job": 422, "start route job": 422}
 
 # who → route → allowed
 ALLOWED = {
@@ -64,8 +72,10 @@ ALLOWED = {
         "health",
         "start export job",
         "list jobs",
+        "start alignment job",
+        "start route job",
     },
-    VEHICLE: {"push samples", "read mission", "read prior", "health"},
+    VEHICLE: {"push samples", "read mission", "read prior", "health", "start route job"},
     OTHER_VEHICLE: {"health"},
 }
 
@@ -75,20 +85,22 @@ ALLOWED = {
 def test_role_matrix(setup, who, route) -> None:
     client, mission = setup
     method, path, kwargs = ROUTES[route]
-    kwargs = {k: _fill(v, who) for k, v in kwargs.items()}
     headers = {"Authorization": f"Bearer {who}"} if who else {}
+    kwargs = {k: _fill(v, who, mission) for k, v in kwargs.items()}
     r = getattr(client, method)(path.format(m=mission), headers=headers, **kwargs)
-    if route in ALLOWED[who]:
+    if route in ALLOWED[who] and route in ALLOWED_STATUS:
+        assert r.status_code == ALLOWED_STATUS[route], (route, who, r.status_code, r.text)
+    elif route in ALLOWED[who]:
         assert r.status_code < 400, (route, who, r.status_code, r.text)
     else:
         assert r.status_code == (401 if who is None else 403), (route, who, r.status_code)
 
 
-def _fill(value: object, who: str | None) -> object:
+def _fill(value: object, who: str | None, mission: str) -> object:
     if isinstance(value, dict):
-        return {k: _fill(v, who) for k, v in value.items()}
+        return {k: _fill(v, who, mission) for k, v in value.items()}
     if isinstance(value, str):
-        return value.replace("{who}", who or "anon")
+        return value.replace("{who}", who or "anon").replace("{m}", mission)
     return value
 
 

@@ -125,6 +125,36 @@ def _cmd_export_costmap(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_align(args: argparse.Namespace) -> int:
+    params = {
+        "mission": args.mission,
+        "extent_m": args.extent,
+        "step_m": args.step,
+        "method": args.method,
+    }
+    result = run_job(args, "alignment", params)
+    if not result:
+        return 0
+    if args.apply:
+        queue = _queue(args)
+        summary = queue.service.apply_offset(args.mission, *result["best_offset_m"])
+        result["applied"] = {"model_version": summary["model_version"]}
+    if args.json:
+        _print(result, True)
+        return 0
+    e, n = result["best_offset_m"]
+    print(f"best offset      east {e:+.3f} m, north {n:+.3f} m (refined)")
+    ge, gn = result["best_offset_on_grid_m"]
+    print(f"on the grid      east {ge:+.3f} m, north {gn:+.3f} m")
+    print(f"gain over zero   {result['gain_nats']:.2f} nats")
+    print(f"examples         {result['n_examples']} used, {result['n_dropped']} dropped")
+    for name, path in result["files"].items():
+        print(f"{name:<16} {path}")
+    if args.apply:
+        print(f"applied          model version {result['applied']['model_version']}")
+    return 0
+
+
 def _cmd_route(args: argparse.Namespace) -> int:
     from mollsvc.service.routes import store_cost_raster
 
@@ -217,6 +247,18 @@ def add_job_commands(commands: argparse._SubParsersAction, common: argparse.Argu
     p.add_argument("mission")
     p.add_argument("--out", type=Path, help="move the COG here")
     p.set_defaults(func=_cmd_export_costmap)
+
+    p = commands.add_parser(
+        "align", parents=[waits], help="search the imagery/vehicle misregistration of a mission"
+    )
+    p.add_argument("mission")
+    p.add_argument("--extent", type=float, default=6.3, help="search ±extent m (default 6.3)")
+    p.add_argument("--step", type=float, help="step in m (default: one feature cell)")
+    p.add_argument("--method", choices=["auto", "fft", "gather"], default="auto")
+    p.add_argument(
+        "--apply", action="store_true", help="then set the offset and relearn the mission"
+    )
+    p.set_defaults(func=_cmd_align)
 
     p = commands.add_parser(
         "route", parents=[waits], help="least-cost legs between waypoints (GeoJSON out)"

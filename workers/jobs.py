@@ -26,6 +26,18 @@ from rasterio.crs import CRS
 from rasterio.windows import Window
 
 from mollsvc.errors import InvalidParameters
+from mollsvc.service.alignment import (
+    AlignmentRequest,
+    finish_alignment,
+    freeze_examples,
+    part_statistics,
+    plan_parts,
+    result_json,
+    stats_bytes,
+    stats_from_bytes,
+    surface_geotiff,
+    surface_png,
+)
 from mollsvc.service.exports import assemble_costmap, plan_bands, predict_band
 from mollsvc.service.missions import Hyperparameters, MissionService
 from mollsvc.service.routes import (
@@ -219,6 +231,88 @@ def _selection_run(ctx: JobContext, params: dict, progress: Progress) -> dict:
     return out
 
 
+# --- misalignment search (chunks: slices of the examples, or blocks of shifts) -------------
+
+
+def _alignment_request(params: dict) -> AlignmentRequest:
+    return AlignmentRequest(params["extent_m"], params["step_m"], params["method"])
+
+
+def _alignment_validate(ctx: JobContext, params: dict) -> dict:
+    record = ctx.service.mission(params["mission"])
+    request = AlignmentRequest(
+        float(params.get("extent_m", 6.3)),
+        None if params.get("step_m") is None else float(params["step_m"]),
+        params.get("method", "auto"),
+    )
+    grid = request.grid(ctx.service.scenes.open(record.scene).grid.resolution)
+    if record.stats.n < 1:
+        raise InvalidParameters(f"mission {record.id} has no examples to align")
+    return {
+        "mission": record.id,
+        "extent_m": request.extent_m,
+        "step_m": request.step_m,
+        "method": request.resolved_method,
+        "shifts": grid.size,
+    }
+
+
+def _alignment_grid(ctx: JobContext, params: dict):
+    record = ctx.service.mission(params["mission"])
+    resolution = ctx.service.scenes.open(record.scene).grid.resolution
+    return _alignment_request(params).grid(resolution)
+
+
+def _alignment_plan(ctx: JobContext, params: dict, progress: Progress) -> list[dict]:
+    examples = freeze_examples(ctx.service, params["mission"])
+    path = ctx.files() / "examples.npz"
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, **examples)
+    tmp.replace(path)
+    return plan_parts(len(examples["y"]), _alignment_grid(ctx, params), params["method"])
+
+
+def _examples(ctx: JobContext) -> dict[str, np.ndarray]:
+    with np.load(ctx.files() / "examples.npz") as z:
+        return {k: z[k] for k in z.files}
+
+
+def _alignment_chunk(ctx: JobContext, params: dict, part: dict, progress: Progress) -> bytes:
+    stats = part_statistics(
+        ctx.service,
+        params["mission"],
+        _examples(ctx),
+        _alignment_grid(ctx, params),
+        params["method"],
+        part,
+    )
+    return stats_bytes(stats)
+
+
+def _alignment_finish(ctx: JobContext, params: dict, payloads: list[bytes], progress: Progress):
+    grid = _alignment_grid(ctx, params)
+    result = finish_alignment(
+        ctx.service,
+        params["mission"],
+        grid,
+        params["method"],
+        [stats_from_bytes(p) for p in payloads],
+    )
+    record = ctx.service.mission(params["mission"])
+    base = (record.offset_x, record.offset_y)
+    (ctx.files() / "evidence.tif").write_bytes(surface_geotiff(result))
+    (ctx.files() / "evidence.png").write_bytes(surface_png(result, base))
+    return {
+        "mission": record.id,
+        "examples_of_model_version": int(_examples(ctx)["version"]),
+        **result_json(result, base),
+        "files": {
+            "evidence.tif": "image/tiff; application=geotiff",
+            "evidence.png": "image/png",
+        },
+    }
+
+
 # --- route costing (one chunk per leg) -----------------------------------------------------
 
 
@@ -283,6 +377,13 @@ KINDS: dict[str, JobKind] = {
             validate=_costmap_validate,
         ),
         JobKind("feature-selection", run=_selection_run, validate=_selection_validate),
+        JobKind(
+            "alignment",
+            plan=_alignment_plan,
+            chunk=_alignment_chunk,
+            finish=_alignment_finish,
+            validate=_alignment_validate,
+        ),
         JobKind(
             "routes",
             plan=_routes_plan,

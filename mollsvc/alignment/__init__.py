@@ -1,0 +1,34 @@
+"""The misalignment search: the learner's evidence for every shift of imagery against
+vehicle positions, from sufficient statistics of all shifts at once (pure arrays)."""
+
+from mollsvc.alignment.search import (
+    DEFAULT_EXTENT_M,
+    DEFAULT_METHOD,
+    METHODS,
+    AlignmentOffset,
+    AlignmentResult,
+    ReadWindow,
+    ShiftGrid,
+    ShiftStats,
+    alignment_from_stats,
+    combine_shift_stats,
+    refine_peak,
+    search_alignment,
+    shift_statistics,
+)
+
+__all__ = [
+    "DEFAULT_EXTENT_M",
+    "DEFAULT_METHOD",
+    "METHODS",
+    "AlignmentOffset",
+    "AlignmentResult",
+    "ReadWindow",
+    "ShiftGrid",
+    "ShiftStats",
+    "alignment_from_stats",
+    "combine_shift_stats",
+    "refine_peak",
+    "search_alignment",
+    "shift_statistics",
+]

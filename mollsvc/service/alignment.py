@@ -1,0 +1,234 @@
+"""The misalignment search of a mission, in parts that separate workers can compute.
+
+The examples are the mission's ledger (one per cell, unit weight) frozen when the search
+starts; shifts are searched around the mission's current offset, so the result's
+`best_offset_m` is the absolute offset (east, north metres) to apply. Features are the raw
+int8 stack values read through the paging cache (exact: value = q/127, `quantum`).
+
+Splitting: with the "fft" method every part computes all shifts for a slice of the
+examples (cost follows the examples' windows); with "gather" every part computes a block
+of shifts for all examples (cost follows the shifts). Parts combine exactly
+(`combine_shift_stats`).
+"""
+
+from __future__ import annotations
+
+import io
+import itertools
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from rasterio.windows import Window
+
+from mollsvc.alignment import (
+    DEFAULT_METHOD,
+    AlignmentResult,
+    ShiftGrid,
+    ShiftStats,
+    alignment_from_stats,
+    combine_shift_stats,
+    shift_statistics,
+)
+from mollsvc.errors import InvalidParameters
+from mollsvc.service.features import FEATURE_SCALE, feature_layer_name
+from mollsvc.service.missions import MissionService, shift_cells
+from tiles.encode import encode_geotiff
+
+EXAMPLES_PER_PART = 25_000
+SHIFTS_PER_PART = 256
+MAX_PARTS = 16
+
+
+@dataclass(frozen=True)
+class AlignmentRequest:
+    """extent_m: search ±extent_m east and north; step_m: the step (None: one cell);
+    method: "fft", "gather" or "auto" (the measured faster one)."""
+
+    extent_m: float = 6.3
+    step_m: float | None = None
+    method: str = "auto"
+
+    def grid(self, resolution: float) -> ShiftGrid:
+        try:
+            return ShiftGrid.from_metres(resolution, self.extent_m, self.step_m)
+        except ValueError as exc:
+            raise InvalidParameters(str(exc)) from None
+
+    @property
+    def resolved_method(self) -> str:
+        if self.method not in ("auto", "fft", "gather"):
+            raise InvalidParameters("method must be auto, fft or gather")
+        return DEFAULT_METHOD if self.method == "auto" else self.method
+
+
+def freeze_examples(service: MissionService, mission_id: str) -> dict[str, np.ndarray]:
+    """The mission's examples now: vehicle-frame cells (m,) int64 and labels y (m,)."""
+    record = service.mission(mission_id)
+    rows = service.missions.all_rows(mission_id)
+    if not len(rows):
+        raise InvalidParameters(f"mission {record.id} has no examples to align")
+    return {"cells": rows.cells, "y": rows.y, "version": np.int64(record.version)}
+
+
+def plan_parts(n_examples: int, grid: ShiftGrid, method: str) -> list[dict]:
+    """Part descriptions: slices of the examples (fft) or blocks of shifts (gather)."""
+    if method == "fft":
+        n = max(1, min(MAX_PARTS, math.ceil(n_examples / EXAMPLES_PER_PART)))
+        edges = np.linspace(0, n_examples, n + 1).astype(int)
+        return [{"examples": [int(a), int(b)]} for a, b in itertools.pairwise(edges)]
+    n = max(1, min(MAX_PARTS, math.ceil(grid.size / SHIFTS_PER_PART)))
+    edges = np.linspace(0, grid.size, n + 1).astype(int)
+    return [{"shifts": [int(a), int(b)]} for a, b in itertools.pairwise(edges)]
+
+
+def part_statistics(
+    service: MissionService,
+    mission_id: str,
+    examples: dict[str, np.ndarray],
+    grid: ShiftGrid,
+    method: str,
+    part: dict,
+) -> ShiftStats:
+    """The statistics of one part (see `plan_parts`)."""
+    record = service.mission(mission_id)
+    scene = service.scenes.open(record.scene)
+    reader = scene.reader(feature_layer_name(record.featureset_id))
+    bands = service.bands(record)
+    d_row, d_col = shift_cells(record.offset_x, record.offset_y, scene.grid.resolution)
+    rows, cols = np.divmod(examples["cells"], scene.grid.width)
+    y = examples["y"]
+    a, b = part.get("examples", [0, len(y)])
+    shifts = np.arange(*part["shifts"]) if "shifts" in part else None
+
+    def read_window(row0: int, col0: int, height: int, width: int) -> np.ma.MaskedArray:
+        stored = reader.read(Window(col0, row0, width, height))
+        values = np.ma.getdata(stored).astype(np.float64) * FEATURE_SCALE
+        mask = np.ma.getmaskarray(stored)
+        if bands is not None:
+            values, mask = values[bands], mask[bands]
+        return np.ma.MaskedArray(values, mask=mask)
+
+    return shift_statistics(
+        read_window,
+        rows[a:b] + d_row,
+        cols[a:b] + d_col,
+        y[a:b],
+        grid,
+        shift_indices=shifts,
+        method=method,
+        quantum=FEATURE_SCALE,
+    )
+
+
+def stats_bytes(stats: ShiftStats) -> bytes:
+    buf = io.BytesIO()
+    np.savez(
+        buf,
+        indices=stats.indices,
+        G=stats.G,
+        b=stats.b,
+        yy=stats.yy,
+        n=stats.n,
+        n_dropped=stats.n_dropped,
+    )
+    return buf.getvalue()
+
+
+def stats_from_bytes(blob: bytes) -> ShiftStats:
+    with np.load(io.BytesIO(blob)) as z:
+        return ShiftStats(
+            z["indices"], z["G"], z["b"], float(z["yy"]), float(z["n"]), int(z["n_dropped"])
+        )
+
+
+def finish_alignment(
+    service: MissionService,
+    mission_id: str,
+    grid: ShiftGrid,
+    method: str,
+    parts: list[ShiftStats],
+) -> AlignmentResult:
+    """The search's result from every part's statistics, under the mission's prior."""
+    record = service.mission(mission_id)
+    hyper = service.hyper(record)
+    alpha = np.asarray(hyper.alpha, np.float64)
+    noise_var = hyper.sigma_l**2 + hyper.sigma_g**2
+    try:
+        return alignment_from_stats(grid, combine_shift_stats(parts), alpha, noise_var, method)
+    except ValueError as exc:
+        raise InvalidParameters(str(exc)) from None
+
+
+def result_json(result: AlignmentResult, base: tuple[float, float]) -> dict:
+    """The result as JSON: offsets absolute (base + shift) and relative, the surface."""
+    e, n = result.best.east_m, result.best.north_m
+    ge, gn = result.best_on_grid.east_m, result.best_on_grid.north_m
+    grid = result.grid
+    return {
+        "best_offset_m": [round(base[0] + e, 4), round(base[1] + n, 4)],
+        "best_offset_on_grid_m": [round(base[0] + ge, 4), round(base[1] + gn, 4)],
+        "shift_m": [round(e, 4), round(n, 4)],
+        "searched_around_m": list(base),
+        "gain_nats": result.gain_nats,
+        "n_examples": result.n_examples,
+        "n_dropped": result.n_dropped,
+        "method": result.method,
+        "grid": {
+            "extent_m": grid.margin * grid.resolution,
+            "step_m": grid.step_m,
+            "shape": list(grid.shape),
+            "axes": "rows: north from +extent down to -extent; cols: east from -extent",
+        },
+        "surface": np.round(result.surface, 4).tolist(),
+    }
+
+
+def surface_geotiff(result: AlignmentResult) -> bytes:
+    """The evidence surface (nats) as a float32 GeoTIFF in offset space: x = east shift,
+    y = north shift (metres), pixel = one grid step; no CRS (not a place on Earth)."""
+    from affine import Affine
+
+    grid = result.grid
+    half = grid.step_m / 2
+    extent = grid.margin * grid.resolution
+    transform = Affine(grid.step_m, 0, -extent - half, 0, -grid.step_m, extent + half)
+    surface = result.surface.astype(np.float32)[None]
+    return encode_geotiff(
+        surface, np.zeros(result.surface.shape, bool), None, transform, ["log_evidence"]
+    )
+
+
+def surface_png(result: AlignmentResult, base: tuple[float, float]) -> bytes:
+    """A plot of the evidence surface with the best shift marked (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    grid = result.grid
+    extent = grid.margin * grid.resolution
+    half = grid.step_m / 2
+    fig, ax = plt.subplots(figsize=(5.2, 4.4), dpi=110)
+    image = ax.imshow(
+        result.surface - result.surface.max(),
+        extent=(-extent - half, extent + half, -extent - half, extent + half),
+        origin="upper",
+        cmap="viridis",
+    )
+    ax.plot([result.best.east_m], [result.best.north_m], "r+", ms=14, mew=2, label="best")
+    ax.plot([0], [0], "wx", ms=8, mew=2, label="current offset")
+    ax.set_xlabel("east shift (m)")
+    ax.set_ylabel("north shift (m)")
+    ax.set_title(
+        f"log evidence − max (nats); best ({base[0] + result.best.east_m:.2f}, "
+        f"{base[1] + result.best.north_m:.2f}) m",
+        fontsize=9,
+    )
+    ax.legend(loc="lower right", fontsize=8)
+    fig.colorbar(image, ax=ax, label="nats")
+    buf = io.BytesIO()
+    fig.tight_layout()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    return buf.getvalue()
