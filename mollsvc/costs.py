@@ -66,3 +66,18 @@ def valid_cost_mask(cost: ArrayLike) -> NDArray[np.bool_]:
     """
     cost = np.asarray(cost, dtype=np.float64)
     return np.isfinite(cost) & (cost > 0) & (cost <= COST_REJECT_ABOVE)
+
+
+ROAD_SPEED_MPS = 5.0
+"""Speed on road (cost COST_MIN), m/s."""
+
+MIN_SPEED_MPS = 0.3
+"""Crawling speed, m/s: the floor of the speed model (dense vegetation and worse)."""
+
+
+def speed_mps(cost: ArrayLike) -> NDArray[np.float64]:
+    """The cost→speed model (m/s) of route estimates and the simulated vehicle:
+    speed = max(MIN_SPEED_MPS, ROAD_SPEED_MPS·√(COST_MIN / cost)) — road 5 m/s, cost 48
+    2.9 m/s, cost 1 600 0.5 m/s, cost ≥ ~4 400 crawling at 0.3 m/s."""
+    cost = np.maximum(np.asarray(cost, np.float64), COST_MIN)
+    return np.maximum(MIN_SPEED_MPS, ROAD_SPEED_MPS * np.sqrt(COST_MIN / cost))

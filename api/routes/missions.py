@@ -91,6 +91,14 @@ def get_mission(
                 "description": "batch id (binary form)",
             },
             {"name": "crs", "in": "query", "required": False, "schema": {"type": "string"}},
+            {
+                "name": "vehicle_x",
+                "in": "query",
+                "required": False,
+                "schema": {"type": "number"},
+                "description": "vehicle position x in crs (binary form; with vehicle_y)",
+            },
+            {"name": "vehicle_y", "in": "query", "required": False, "schema": {"type": "number"}},
         ],
     },
 )
@@ -102,7 +110,8 @@ async def post_samples(
     _: Annotated[Caller, Depends(require_mission_writer)],
 ) -> dict:
     """Push a batch (JSON, or `application/x-npy`: an (n, 4) float array of
-    [x, y, cost, range_m] rows with `batch_id` and `crs` in the query). Idempotent on
+    [x, y, cost, range_m] rows with `batch_id`, `crs` and optionally `vehicle_x`,
+    `vehicle_y` in the query). Idempotent on
     batch_id; returns the ledger counts and the new model version."""
     body = await request.body()
     kind = request.headers.get("content-type", "").split(";")[0].strip()
@@ -120,7 +129,9 @@ async def post_samples(
             raise InvalidSamples(f"need an (n, 4) numeric array, got {rows.shape} {rows.dtype}")
         if len(rows) > MAX_SAMPLES:
             raise InvalidSamples(f"{len(rows)} samples; at most {MAX_SAMPLES} per batch")
-        batch = SampleBatch.from_rows(batch_id, rows, request.query_params.get("crs"))
+        batch = SampleBatch.from_rows(
+            batch_id, rows, request.query_params.get("crs"), _vehicle(request.query_params)
+        )
     elif kind in ("application/json", ""):
         try:
             parsed = SamplesIn.model_validate_json(body)
@@ -140,6 +151,16 @@ async def post_samples(
         metrics.samples.labels(mission).inc(result.received)
     metrics.model_version.labels(mission).set(result.model_version)
     return result.to_dict()
+
+
+def _vehicle(query) -> tuple[float, float] | None:
+    """The binary form's optional vehicle position (vehicle_x, vehicle_y in the query)."""
+    if "vehicle_x" not in query and "vehicle_y" not in query:
+        return None
+    try:
+        return float(query["vehicle_x"]), float(query["vehicle_y"])
+    except (KeyError, ValueError):
+        raise InvalidSamples("vehicle_x and vehicle_y must both be numbers") from None
 
 
 def _first_error(exc: ValueError) -> str:

@@ -9,9 +9,8 @@ Planning cost (per metre) of a cell: from a mission, exp(μ + z·σ_p) (z the `r
 a GeoTIFF, its value (nodata, NaN and values ≤ 0 are impassable). Path cost = Σ step
 length (m) × mean of the two cells' costs — the convention of skimage's MCP_Geometric.
 
-Time model (documented, used for `time_s`): speed(cost) = max(MIN_SPEED, ROAD_SPEED ·
-√(ROAD_COST / cost)) m/s — road (cost 16) at 5 m/s, cost 1600 at 0.5 m/s, floor 0.3 m/s;
-each step takes its length / speed(mean cost of its two cells).
+Time model (`time_s`): `mollsvc.costs.speed_mps` — road (cost 16) at 5 m/s, cost 1600 at
+0.5 m/s, floor 0.3 m/s; each step takes its length / speed(mean cost of its two cells).
 """
 
 from __future__ import annotations
@@ -27,24 +26,15 @@ import rasterio
 from rasterio.errors import RasterioIOError
 from rasterio.windows import Window
 
-from mollsvc.costs import COST_MIN
+from mollsvc.costs import speed_mps
 from mollsvc.errors import InvalidInput, InvalidParameters
 from mollsvc.planning import InvalidEndpoint, NoPath, cost_to_go, plan_leg
 from mollsvc.service.missions import MissionService
 from tiles.encode import encode_geotiff
 from tiles.grid import GridSpec, transform_xy
 
-ROAD_SPEED = 5.0
-ROAD_COST = 16.0
-MIN_SPEED = 0.3
 DEFAULT_MARGIN_M = 100.0
 MAX_LEGS = 200
-
-
-def speed_mps(cost: np.ndarray) -> np.ndarray:
-    """Speed (m/s) on cells of a given traversal cost (distance ratio)."""
-    cost = np.maximum(np.asarray(cost, np.float64), COST_MIN)
-    return np.maximum(MIN_SPEED, ROAD_SPEED * np.sqrt(ROAD_COST / cost))
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,254 @@
+"""One simulated run: the vehicle perceives, (optionally) learns through the service,
+plans and drives from a start to a goal; time, distance and interventions are counted.
+
+Modes: "perception" — perceived costs, `default_cost` elsewhere; "moll" — also the
+mission's prior where confident, pushed samples every tick and a prior patch pulled every
+`prior_every_s`; "oracle" — the true cost map as a confident prior everywhere (the limit
+of what any prior can give).
+
+Vehicle model: speed = `mollsvc.costs.speed_mps` of the true cost of the cell it is in;
+it follows the planned path through planning-cell centres. Re-plans every `replan_s` and
+whenever its map says the next part of the path became impassable.
+
+Interventions (counted, the run continues):
+- entering a lethal cell (true cost ≥ LETHAL_COST): the operator moves the vehicle back
+  to its last safe pose (where it was at the start of that tick) and marks the cell;
+- no progress — the remaining distance to the goal along passable cells of the true map
+  (geodesic, so a needed detour is progress) not improved by 1 m for `stuck_s` seconds —
+  the operator moves the vehicle back to the pose of its best progress and shows it the
+  true costs within `guide_radius_m`.
+A run that has not reached the goal after `max_time_s` ends unfinished.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mollsvc.costs import speed_mps
+from mollsvc.planning import cost_to_go
+from mollsvc.sim.perception import Perception, Sensor
+from mollsvc.sim.planner import PlanningMap, block_max
+from mollsvc.sim.world import LETHAL_COST, World
+
+MODES = ("perception", "moll", "oracle")
+
+
+@dataclass(frozen=True)
+class PriorPatch:
+    """A prior on the scene grid: window origin (row0, col0), cost and confidence
+    (rows, cols)."""
+
+    row0: int
+    col0: int
+    cost: NDArray[np.float32]
+    confident: NDArray[np.bool_]
+
+
+class PriorClient(Protocol):
+    """The service as the vehicle sees it (HTTP on loopback, or in-process)."""
+
+    def push(self, batch_id: str, rows: NDArray, vehicle: tuple[float, float]) -> None: ...
+
+    def prior(self, x: float, y: float, radius_m: float) -> PriorPatch: ...
+
+
+@dataclass(frozen=True)
+class DriveParams:
+    """tick_hz: perception and control rate; push_range_m: samples pushed (≤ the
+    service's max range); prior_every_s / patch_radius_m: the prior pulls; replan_s;
+    planning_resolution_m: planning cell size (a whole number of scene cells);
+    default_cost: assumed where nothing is known; goal_radius_m; stuck_s;
+    guide_radius_m; max_time_s."""
+
+    tick_hz: float = 5.0
+    push_range_m: float = 12.0
+    prior_every_s: float = 2.0
+    patch_radius_m: float = 75.0
+    replan_s: float = 2.0
+    planning_resolution_m: float = 1.0
+    default_cost: float = 48.0
+    goal_radius_m: float = 2.0
+    stuck_s: float = 120.0
+    guide_radius_m: float = 30.0
+    max_time_s: float = 1800.0
+
+
+@dataclass
+class RunResult:
+    mode: str
+    finished: bool
+    time_s: float
+    distance_m: float
+    interventions: int
+    lethal_entries: int
+    stuck_events: int
+    replans: int
+    track: NDArray[np.float64] = field(repr=False)
+    visited: NDArray[np.int64] = field(repr=False)
+    """Planning cells (n, 2) whose centres the vehicle passed, in order, from the start's."""
+
+    @property
+    def speed_mps(self) -> float:
+        return self.distance_m / self.time_s if self.time_s > 0 else 0.0
+
+    def to_dict(self) -> dict:
+        return {
+            "mode": self.mode,
+            "finished": self.finished,
+            "time_s": round(self.time_s, 2),
+            "distance_m": round(self.distance_m, 2),
+            "speed_mps": round(self.speed_mps, 3),
+            "interventions": self.interventions,
+            "lethal_entries": self.lethal_entries,
+            "stuck_events": self.stuck_events,
+            "replans": self.replans,
+        }
+
+
+def drive(
+    world: World,
+    start: tuple[float, float],
+    goal: tuple[float, float],
+    mode: str,
+    *,
+    client: PriorClient | None = None,
+    params: DriveParams | None = None,
+    perception: Perception | None = None,
+    seed: int = 0,
+    on_tick=None,
+) -> RunResult:
+    """Drive from `start` to `goal` (x, y metres in the scene CRS) in `mode`."""
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}")
+    if mode == "moll" and client is None:
+        raise ValueError("the moll mode needs a client of the service")
+    params = params or DriveParams()
+    perception = perception or Perception()
+    rng = np.random.default_rng(seed)
+    factor = max(1, round(params.planning_resolution_m / world.grid.resolution))
+    pmap = PlanningMap(world.grid, factor, params.default_cost)
+    if mode == "oracle":
+        pmap.set_prior_everywhere(world.cost)
+    sensor = Sensor(world, perception)
+    dt = 1.0 / params.tick_hz
+    pos = np.array(start, np.float64)
+    goal_xy = np.array(goal, np.float64)
+    goal_cell = pmap.cell_of(*goal)
+    track = [pos.copy()]
+    visited = [pmap.cell_of(*pos)]
+    t, distance, tick = 0.0, 0.0, 0
+    lethal_entries = stuck_events = replans = 0
+    path: NDArray[np.float64] | None = None
+    next_plan, next_prior = 0.0, 0.0
+    remaining = geodesic_distance(world, pmap, goal_cell)
+    best_dist, best_pose, best_t = remaining[pmap.cell_of(*pos)], pos.copy(), 0.0
+    planned_version = -1
+    while t < params.max_time_s:
+        if math.dist(pos, goal_xy) <= params.goal_radius_m:
+            return _result(
+                mode, True, t, distance, lethal_entries, stuck_events, replans, track, visited
+            )
+        # perceive (and teach the service what the vehicle sees nearby)
+        samples = sensor.sense(pos[0], pos[1], rng)
+        rows, cols = world.grid.xy_to_rowcol(samples[:, 0], samples[:, 1])
+        pmap.add_perception(rows, cols, samples[:, 2], samples[:, 3])
+        if mode == "moll":
+            near = samples[samples[:, 3] <= params.push_range_m]
+            client.push(f"t{tick:06d}", near, (float(pos[0]), float(pos[1])))
+            if t >= next_prior:
+                patch = client.prior(pos[0], pos[1], params.patch_radius_m)
+                pmap.set_prior(patch.row0, patch.col0, patch.cost, patch.confident)
+                next_prior = t + params.prior_every_s
+        # plan
+        blocked_ahead = path is not None and _blocked(pmap, path[:8])
+        if path is None or t >= next_plan or blocked_ahead:
+            if pmap.version != planned_version or path is None or blocked_ahead:
+                here = pmap.cell_of(*pos)
+                if tuple(visited[-1]) != here:  # re-planned between two centres
+                    visited.append(here)
+                cells = pmap.plan(here, goal_cell)
+                path = None
+                if cells is not None:  # through cell centres, ending on the goal itself
+                    path = np.vstack([pmap.centre(cells)[1:-1], goal_xy[None]])
+                planned_version = pmap.version
+                replans += 1
+            next_plan = t + params.replan_s
+        # move
+        safe = pos.copy()
+        if path is not None and len(path):
+            budget = float(speed_mps(world.cost_at(*pos))[()]) * dt
+            pos, reached, path, moved = _advance(pos, path, budget)
+            distance += moved
+            visited.extend(pmap.cell_of(x, y) for x, y in reached)
+        tick += 1
+        t = tick * dt  # (not t += dt: no drift over thousands of ticks)
+        if world.cost_at(*pos) >= LETHAL_COST:
+            lethal_entries += 1
+            pmap.mark_lethal(*pos)
+            distance -= math.dist(pos, safe)
+            pos, path = safe, None
+        d = remaining[pmap.cell_of(*pos)]
+        if d < best_dist - 1.0:
+            best_dist, best_pose, best_t = d, pos.copy(), t
+        elif t - best_t >= params.stuck_s:
+            stuck_events += 1
+            pos, path, best_t = best_pose.copy(), None, t
+            pmap.reveal(world.cost, pos[0], pos[1], params.guide_radius_m)
+        track.append(pos.copy())
+        if on_tick is not None:
+            on_tick(t, pos)
+    return _result(mode, False, t, distance, lethal_entries, stuck_events, replans, track, visited)
+
+
+def geodesic_distance(
+    world: World, pmap: PlanningMap, goal_cell: tuple[int, int]
+) -> NDArray[np.float64]:
+    """Metres from each planning cell to the goal through cells passable on the true map
+    (inf where the goal cannot be reached)."""
+    passable = block_max(world.cost, pmap.factor, LETHAL_COST) < LETHAL_COST
+    unit = np.where(passable, 1.0, np.inf)
+    return cost_to_go(unit, goal_cell, resolution=pmap.resolution)
+
+
+def _result(mode, finished, t, distance, lethal, stuck, replans, track, visited) -> RunResult:
+    return RunResult(
+        mode,
+        finished,
+        t,
+        distance,
+        lethal + stuck,
+        lethal,
+        stuck,
+        replans,
+        np.array(track),
+        np.array(visited, np.int64),
+    )
+
+
+def _blocked(pmap: PlanningMap, points: NDArray[np.float64]) -> bool:
+    """True if the map now says one of these points (x, y) is impassable."""
+    return any(pmap.perceived[pmap.cell_of(x, y)] >= pmap.blocked_above for x, y in points)
+
+
+def _advance(
+    pos: NDArray[np.float64], path: NDArray[np.float64], budget: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], float]:
+    """Move up to `budget` metres along the polyline `path` (waypoints ahead): the new
+    position, the waypoints reached, those still ahead, the metres moved."""
+    moved = 0.0
+    i = 0
+    while i < len(path) and budget > 1e-9:
+        step = path[i] - pos
+        length = float(np.hypot(*step))
+        if length <= budget:
+            pos, budget, moved, i = path[i].copy(), budget - length, moved + length, i + 1
+        else:
+            pos = pos + step * (budget / length)
+            moved += budget
+            budget = 0.0
+    return pos, path[:i], path[i:], moved

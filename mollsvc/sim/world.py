@@ -1,0 +1,114 @@
+"""The simulated world: a real labelled scene and its ground-truth traversal cost.
+
+Frames: the world lives on a scene grid (`GridSpec`: rows, cols; x, y metres in the
+scene CRS). Classes come from a label raster (integer codes) or an RGB-coded mask with a
+colour → class legend; a class → cost table gives each cell its true cost (a distance
+ratio, 16 = road). Cells whose class is lethal are impassable.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from mollsvc.costs import COST_MAX
+from tiles.grid import GridSpec
+
+DEFAULT_CLASS_COSTS: dict[str, float] = {
+    # the suggested table of ../shared/data/README.md, by class name of each dataset
+    "Road": 16.0,
+    "impervious road": 16.0,
+    "Land (unpaved)": 32.0,
+    "barren": 32.0,
+    "low vegetation": 48.0,
+    "Unlabeled": 48.0,
+    "Vegetation": 10000.0,
+    "tree canopy": 10000.0,
+    "Building": COST_MAX,
+    "Water": COST_MAX,
+    "water": COST_MAX,
+    "impervious other": COST_MAX,
+}
+"""Ground-truth cost per class: road 16, unpaved/barren 32, low vegetation (and the Dubai
+"Unlabeled" open ground) 48, trees 10 000 (passable, crawling), buildings and water lethal."""
+
+LETHAL_COST = COST_MAX
+"""A true cost at or above this is impassable (entering it is an intervention)."""
+
+
+@dataclass(frozen=True)
+class World:
+    """Ground truth on a scene grid: cost (rows, cols) float32 distance ratio, classes
+    (rows, cols) int16 index into `class_names`, the grid."""
+
+    grid: GridSpec
+    cost: NDArray[np.float32]
+    classes: NDArray[np.int16]
+    class_names: tuple[str, ...]
+    class_costs: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        if self.cost.shape != self.grid.shape or self.classes.shape != self.grid.shape:
+            raise ValueError(f"cost and classes must be {self.grid.shape} like the grid")
+
+    @property
+    def lethal(self) -> NDArray[np.bool_]:
+        return self.cost >= LETHAL_COST
+
+    def cost_at(self, x: float, y: float) -> float:
+        """True cost of the cell holding (x, y) metres; lethal outside the grid."""
+        r, c = self.grid.xy_to_rowcol(np.array([x]), np.array([y]))
+        if not self.grid.contains(r, c)[0]:
+            return float(LETHAL_COST)
+        return float(self.cost[r[0], c[0]])
+
+
+def world_from_classes(
+    grid: GridSpec,
+    classes: NDArray[np.integer],
+    class_names: list[str],
+    class_costs: dict[str, float] | None = None,
+) -> World:
+    """A world from class indices (rows, cols) into `class_names` and a class → cost
+    table (default `DEFAULT_CLASS_COSTS`); every class present needs a cost."""
+    table = DEFAULT_CLASS_COSTS if class_costs is None else class_costs
+    missing = sorted({class_names[i] for i in np.unique(classes)} - set(table))
+    if missing:
+        raise ValueError(f"no cost for classes {missing}; give a class → cost table")
+    costs = tuple(float(table.get(n, np.nan)) for n in class_names)
+    lut = np.array(costs, np.float32)
+    return World(grid, lut[classes], classes.astype(np.int16), tuple(class_names), costs)
+
+
+def classes_from_rgb_mask(
+    mask_path: Path, legend: dict[str, str], unknown: str = "Unlabeled"
+) -> tuple[NDArray[np.int16], list[str]]:
+    """Class indices from an RGB-coded mask with a legend {"(r, g, b)": class name};
+    colours not in the legend (e.g. (0, 0, 0)) are `unknown`."""
+    image = cv2.imread(str(mask_path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise ValueError(f"cannot read the mask {mask_path}")
+    rgb = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    names = sorted(set(legend.values()) | {unknown})
+    classes = np.full(rgb.shape[:2], names.index(unknown), np.int16)
+    for colour, name in legend.items():
+        code = tuple(int(v) for v in colour.strip("()").split(","))
+        classes[(rgb == code).all(axis=-1)] = names.index(name)
+    return classes, names
+
+
+def sample_world(grid: GridSpec) -> World:
+    """The bundled sample scene's world (its RGB mask and legend) on its scene grid."""
+    from mollsvc.sample import sample_scene
+
+    sample = sample_scene()
+    legend = json.loads(Path(sample.legend).read_text())["mask_rgb_to_class"]
+    classes, names = classes_from_rgb_mask(sample.labels, legend)
+    if classes.shape != grid.shape:
+        raise ValueError(f"the mask is {classes.shape}, the scene grid {grid.shape}")
+    return world_from_classes(grid, classes, names)

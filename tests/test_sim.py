@@ -1,0 +1,148 @@
+"""Simulator invariants on the real labelled sample scene: determinism, perception noise
+statistics, interventions, and the oracle driving the planner's optimum."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mollsvc.planning import least_cost_path
+from mollsvc.service.missions import MissionService
+from mollsvc.service.scenes import register_sample_scene
+from mollsvc.sim.courses import DRIVABLE_MAX_COST, draw_courses
+from mollsvc.sim.drive import DriveParams, drive
+from mollsvc.sim.perception import Perception, Sensor
+from mollsvc.sim.planner import PlanningMap, block_max
+from mollsvc.sim.transport import InProcessClient
+from mollsvc.sim.world import LETHAL_COST, sample_world
+from tests.api_helpers import truth_cost
+
+PERFECT = Perception(noise_at_0=0.0, noise_per_m=0.0, misclass_at_0=0.0, misclass_per_m=0.0)
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory: pytest.TempPathFactory):
+    service = MissionService.open(tmp_path_factory.mktemp("sim"), cache_bytes=64 << 20)
+    scene = register_sample_scene(service.scenes)
+    world = sample_world(service.scenes.open(scene).grid)
+    return service, scene, world
+
+
+@pytest.fixture(scope="module")
+def course(setup):
+    _, _, world = setup
+    return draw_courses(world, 1, seed=2, min_distance_m=120.0)[0]
+
+
+def test_world_costs_are_the_class_table_on_the_real_mask(setup):
+    _, _, world = setup
+    np.testing.assert_array_equal(world.cost, truth_cost().astype(np.float32))
+
+
+def test_courses_are_reproducible_drivable_and_far_apart(setup):
+    _, _, world = setup
+    a = draw_courses(world, 5, seed=7, min_distance_m=200.0)
+    b = draw_courses(world, 5, seed=7, min_distance_m=200.0)
+    assert a == b and a != draw_courses(world, 5, seed=8, min_distance_m=200.0)
+    for c in a:
+        assert c.length_m >= 200.0
+        assert world.cost_at(*c.start) <= DRIVABLE_MAX_COST
+        assert world.cost_at(*c.goal) <= DRIVABLE_MAX_COST
+
+
+def test_perception_noise_and_misclassification_match_their_parameters(setup):
+    _, _, world = setup
+    x, y = draw_courses(world, 1, seed=1)[0].start
+    rng = np.random.default_rng(0)
+    noisy = Perception(noise_at_0=0.1, noise_per_m=0.01, misclass_at_0=0.0, misclass_per_m=0.0)
+    rows = np.concatenate([Sensor(world, noisy).sense(x, y, rng) for _ in range(40)])
+    true = np.array([world.cost_at(a, b) for a, b in rows[:, :2]])
+    # cells whose true cost is ≥ 3σ from both clipping bounds (16 and lethal)
+    room = 3 * noisy.sigma(rows[:, 3])
+    inside = (np.log(true / 16) > room) & (np.log(LETHAL_COST / true) > room)
+    log_ratio = np.log(rows[inside, 2] / true[inside])
+    r = rows[inside, 3]
+    for lo, hi in [(0, 5), (5, 10), (10, 15)]:
+        sel = (r >= lo) & (r < hi)
+        expected = noisy.sigma(r[sel])
+        assert abs(log_ratio[sel].mean()) < 0.02
+        assert log_ratio[sel].std() == pytest.approx(np.sqrt(np.mean(expected**2)), rel=0.05)
+    wrong = Perception(noise_at_0=0.0, noise_per_m=0.0, misclass_at_0=0.05, misclass_per_m=0.02)
+    rows = np.concatenate([Sensor(world, wrong).sense(x, y, rng) for _ in range(40)])
+    true = np.array([world.cost_at(a, b) for a, b in rows[:, :2]])
+    classes = np.asarray(world.class_costs)
+    p_differs = 1 - np.mean(np.isclose(classes[:, None], classes[None, :]), axis=0).mean()
+    for lo, hi in [(0, 5), (10, 15)]:
+        sel = (rows[:, 3] >= lo) & (rows[:, 3] < hi)
+        expected = (wrong.misclass(rows[sel, 3]) * p_differs).mean()
+        assert np.mean(rows[sel, 2] != true[sel]) == pytest.approx(expected, rel=0.15)
+    assert rows[:, 3].max() <= wrong.range_m
+
+
+def test_runs_are_deterministic_for_a_seed(setup, course):
+    _, _, world = setup
+    a = drive(world, course.start, course.goal, "perception", seed=4)
+    b = drive(world, course.start, course.goal, "perception", seed=4)
+    assert a.finished and a.to_dict() == b.to_dict()
+    np.testing.assert_array_equal(a.track, b.track)
+
+
+def test_the_vehicle_is_never_in_a_lethal_cell_without_an_intervention(setup):
+    _, _, world = setup
+
+    def crosses_lethal(c) -> bool:
+        t = np.linspace(0, 1, 500)[:, None]
+        line = np.array(c.start) * (1 - t) + np.array(c.goal) * t
+        return any(world.cost_at(x, y) >= LETHAL_COST for x, y in line)
+
+    course = next(c for c in draw_courses(world, 10, seed=3) if crosses_lethal(c))
+    seen: list[float] = []
+    blind = Perception(range_m=0.01, noise_at_0=0.0, noise_per_m=0.0, misclass_at_0=0.0)
+    result = drive(
+        world,
+        course.start,
+        course.goal,
+        "perception",
+        perception=blind,
+        params=DriveParams(max_time_s=240.0),
+        on_tick=lambda t, pos: seen.append(world.cost_at(*pos)),
+    )
+    assert result.lethal_entries > 0  # blind, it does run into buildings …
+    assert max(seen) < LETHAL_COST  # … and every time it is put back and counted
+    assert result.interventions == result.lethal_entries + result.stuck_events
+
+
+def test_with_a_perfect_prior_the_vehicle_drives_the_planners_optimum(setup, course):
+    _, _, world = setup
+    params = DriveParams(goal_radius_m=0.01)  # drive onto the goal itself
+    result = drive(world, course.start, course.goal, "oracle", perception=PERFECT, params=params)
+    assert result.finished and result.interventions == 0
+    pmap = PlanningMap(world.grid, 2, params.default_cost)
+    truth = block_max(world.cost, 2, LETHAL_COST).astype(np.float64)
+    truth[truth >= pmap.blocked_above] = np.inf
+    start, goal = pmap.cell_of(*course.start), pmap.cell_of(*course.goal)
+    optimum = least_cost_path(truth, start, goal, resolution=pmap.resolution).cost
+    cells = result.visited
+    assert tuple(cells[0]) == start and tuple(cells[-1]) == goal
+    steps = np.hypot(*np.diff(cells, axis=0).T) * pmap.resolution
+    costs = truth[cells[:, 0], cells[:, 1]]
+    driven = float(np.sum(steps * 0.5 * (costs[1:] + costs[:-1])))
+    assert driven == pytest.approx(optimum, rel=1e-9)
+
+
+def test_moll_learns_through_the_service_in_process(setup, course):
+    service, scene, world = setup
+    mission = service.create_mission(scene).id
+    client = InProcessClient(service, mission)
+    result = drive(
+        world,
+        course.start,
+        course.goal,
+        "moll",
+        client=client,
+        params=DriveParams(max_time_s=30.0),
+    )
+    record = service.mission(mission)
+    assert record.n_batches == 150 or result.finished  # 30 s at 5 Hz
+    assert record.stats.n > 1000 and record.version > 0
+    assert len(service.missions.track(mission)) == record.n_batches
