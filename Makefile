@@ -22,8 +22,7 @@ $(BENCH_STAMP): $(STAMP)
 	touch $(BENCH_STAMP)
 
 run: $(STAMP)
-	$(BIN)/mollsvc --data-dir $(DATA_DIR) sample
-	$(BIN)/mollsvc --data-dir $(DATA_DIR) serve
+	$(BIN)/mollsvc --data-dir $(DATA_DIR) demo
 
 # Debian packages the tests use (the browser test skips with a reason when unavailable).
 debs:

@@ -73,8 +73,14 @@ def add_serve_command(
     p.set_defaults(func=_cmd_serve)
 
 
+def add_demo(commands: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    from api.demo import add_demo_command
+
+    add_demo_command(commands, common)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    return domain_cli.main(argv, extra=[add_serve_command, add_job_commands])
+    return domain_cli.main(argv, extra=[add_serve_command, add_job_commands, add_demo])
 
 
 if __name__ == "__main__":

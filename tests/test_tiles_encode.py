@@ -211,3 +211,11 @@ def test_unknown_colormaps_say_what_is_accepted():
 def test_rgb_passthrough_rounds_and_clips_to_8_bits():
     values = np.float32([[[-5, 0.4, 0.6, 254.6, 300, np.nan]]])
     assert rgb8(values).tolist() == [[[0, 0, 1, 255, 255, 0]]]
+
+
+def test_npy_saturates_beyond_float16_instead_of_overflowing() -> None:
+    from tiles.encode import encode_npy
+
+    data = np.array([[[65535.0, -1e6, 48.0]]])
+    loaded = np.load(io.BytesIO(encode_npy(data, np.zeros((1, 3), bool))))
+    np.testing.assert_array_equal(loaded[0, 0], np.array([65504.0, -65504.0, 48.0], np.float16))

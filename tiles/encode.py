@@ -86,15 +86,16 @@ def encode_npy(data: np.ndarray, mask: np.ndarray) -> bytes:
     """An .npy file (numpy's `np.save` format, loads with `np.load`) of `data`
     (bands, rows, cols) as float16 in C order, NaN where `mask` (rows, cols) is True.
 
-    float16 keeps about 3 significant digits and |values| ≤ 65504 (ln cost, σ and features
-    fit; larger values become inf).
+    float16 keeps about 3 significant digits and |values| ≤ 65504: larger finite values
+    saturate at ±65504 (a lethal cost, 65535, reads back as 65504), never inf.
     """
     if data.ndim != 3 or data.shape[1:] != mask.shape:
         raise ValueError(
             f"NPY needs (bands, rows, cols) data and a (rows, cols) mask, got "
             f"{data.shape} and {mask.shape}"
         )
-    half = np.where(mask, np.float16(np.nan), data.astype(np.float16))
+    limit = float(np.finfo(np.float16).max)
+    half = np.where(mask, np.float16(np.nan), np.clip(data, -limit, limit).astype(np.float16))
     buf = io.BytesIO()
     np.save(buf, np.ascontiguousarray(half), allow_pickle=False)
     return buf.getvalue()

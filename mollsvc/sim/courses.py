@@ -34,10 +34,12 @@ def draw_courses(
     seed: int = 0,
     min_distance_m: float = 200.0,
     margin_m: float = 10.0,
+    max_distance_m: float = float("inf"),
     max_tries: int = 10_000,
 ) -> list[Course]:
     """n courses: starts and goals drawn uniformly (seeded) among drivable cells at least
-    `margin_m` from the scene edge, `min_distance_m` apart (straight line), and connected
+    `margin_m` from the scene edge, `min_distance_m` to `max_distance_m` apart (straight
+    line), and connected
     through passable cells on the true map (checked on a 1 m grid)."""
     grid = world.grid
     res = grid.resolution
@@ -59,7 +61,7 @@ def draw_courses(
             return courses
         a, b = rng.integers(0, len(rows), 2)
         ra, ca, rb, cb = rows[a], cols[a], rows[b], cols[b]
-        if np.hypot(ra - rb, ca - cb) * res < min_distance_m:
+        if not min_distance_m <= np.hypot(ra - rb, ca - cb) * res <= max_distance_m:
             continue
         start_cell = (int(ra) // factor, int(ca) // factor)
         if not np.isfinite(coarse[start_cell]):

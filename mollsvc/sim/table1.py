@@ -1,0 +1,193 @@
+"""Table 1: perception-only vs MOLL vs the oracle prior on the same seeded courses.
+
+For every course each mode drives from the same start to the same goal with the same
+perception noise seed; MOLL learns from scratch on a fresh mission (no prior training).
+Reported per course and as medians: time (s), distance (m), average speed (m/s),
+interventions, and MOLL's share of the oracle's time gain,
+(T_perception − T_moll) / (T_perception − T_oracle).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mollsvc.sim.courses import Course
+from mollsvc.sim.drive import MODES, DriveParams, PriorClient, RunResult, drive
+from mollsvc.sim.perception import Perception
+from mollsvc.sim.world import World
+
+Log = Callable[[str], None]
+
+
+def run_table1(
+    world: World,
+    courses: list[Course],
+    new_client: Callable[[Course], PriorClient],
+    *,
+    modes: tuple[str, ...] = MODES,
+    params: DriveParams | None = None,
+    perception: Perception | None = None,
+    log: Log | None = None,
+) -> dict[int, dict[str, RunResult]]:
+    """Drive every course in every mode; `new_client(course)` gives MOLL a fresh mission."""
+    out: dict[int, dict[str, RunResult]] = {}
+    for course in courses:
+        out[course.index] = {}
+        for mode in modes:
+            started = time.perf_counter()
+            client = new_client(course) if mode == "moll" else None
+            result = drive(
+                world,
+                course.start,
+                course.goal,
+                mode,
+                client=client,
+                params=params,
+                perception=perception,
+                seed=course.index,
+            )
+            out[course.index][mode] = result
+            if log is not None:
+                log(
+                    f"course {course.index} ({course.length_m:.0f} m) {mode:<10} "
+                    f"{result.time_s:7.1f} s {result.distance_m:7.1f} m "
+                    f"{result.interventions} interventions"
+                    f"{'' if result.finished else ' (unfinished)'} "
+                    f"[{time.perf_counter() - started:.1f} s wall]"
+                )
+    return out
+
+
+MIN_ORACLE_GAIN = 0.02
+"""Below this fraction of the perception-only time the oracle's gain is noise: no share."""
+
+
+def moll_share(t_perception: float, t_moll: float, t_oracle: float) -> float | None:
+    """MOLL's share of the oracle's time gain; None when the oracle gains less than
+    MIN_ORACLE_GAIN of the perception-only time (a ratio of noise)."""
+    gain = t_perception - t_oracle
+    if gain <= MIN_ORACLE_GAIN * t_perception:
+        return None
+    return (t_perception - t_moll) / gain
+
+
+def summary(results: dict[int, dict[str, RunResult]], courses: list[Course]) -> dict:
+    """JSON-ready per-course values and medians per mode."""
+    per_course = []
+    for c in courses:
+        runs = results[c.index]
+        row = {
+            "course": c.index,
+            "start": list(c.start),
+            "goal": list(c.goal),
+            "straight_m": round(c.length_m, 1),
+            **{m: r.to_dict() for m, r in runs.items()},
+        }
+        if {"perception", "moll", "oracle"} <= runs.keys():
+            row["moll_share_of_oracle_gain"] = moll_share(
+                runs["perception"].time_s, runs["moll"].time_s, runs["oracle"].time_s
+            )
+        per_course.append(row)
+    modes = list(next(iter(results.values())).keys()) if results else []
+    medians = {}
+    for m in modes:
+        rs = [results[c.index][m] for c in courses]
+        medians[m] = {
+            "time_s": float(np.median([r.time_s for r in rs])),
+            "distance_m": float(np.median([r.distance_m for r in rs])),
+            "speed_mps": float(np.median([r.speed_mps for r in rs])),
+            "interventions": int(sum(r.interventions for r in rs)),
+            "finished": int(sum(r.finished for r in rs)),
+        }
+    out = {"courses": per_course, "median": medians}
+    if {"perception", "moll", "oracle"} <= medians.keys():
+        med = medians
+        out["median"]["moll_share_of_oracle_gain"] = moll_share(
+            med["perception"]["time_s"], med["moll"]["time_s"], med["oracle"]["time_s"]
+        )
+        out["median"]["moll_time_change"] = (
+            med["moll"]["time_s"] / med["perception"]["time_s"] - 1.0
+        )
+    return out
+
+
+def format_table(report: dict) -> str:
+    """The medians as a text table (time, distance, speed, interventions per mode)."""
+    med = report["median"]
+    modes = [m for m in MODES if m in med]
+    head = f"{'':<22}" + "".join(f"{m:>14}" for m in modes)
+    lines = [head]
+    for key, label, fmt in (
+        ("time_s", "time (s, median)", "{:14.1f}"),
+        ("distance_m", "distance (m, median)", "{:14.1f}"),
+        ("speed_mps", "speed (m/s, median)", "{:14.2f}"),
+        ("interventions", "interventions (total)", "{:14d}"),
+        ("finished", "finished", "{:14d}"),
+    ):
+        lines.append(f"{label:<22}" + "".join(fmt.format(med[m][key]) for m in modes))
+    if "moll_time_change" in med:
+        share = med["moll_share_of_oracle_gain"]
+        oracle = med["oracle"]["time_s"] / med["perception"]["time_s"] - 1.0
+        lines.append(
+            f"time vs perception-only: MOLL {med['moll_time_change']:+.0%}, oracle {oracle:+.0%}; "
+            + (
+                f"MOLL's share of the oracle's gain {share:.0%}"
+                if share is not None
+                else f"the oracle gains < {MIN_ORACLE_GAIN:.0%} here: no share"
+            )
+        )
+    return "\n".join(lines)
+
+
+def write_report(report: dict, folder: Path) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "table1.json"
+    path.write_text(json.dumps(report, indent=1))
+    return path
+
+
+def plot_course(
+    image: NDArray[np.uint8],
+    world: World,
+    course: Course,
+    runs: dict[str, RunResult],
+    path: Path,
+) -> Path:
+    """The imagery (rows, cols, 3) with each mode's driven track, start and goal (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    grid = world.grid
+    left, bottom, right, top = grid.bounds
+    fig, ax = plt.subplots(figsize=(7, 7 * grid.height / grid.width), dpi=110)
+    ax.imshow(image, extent=(left, right, bottom, top))
+    colours = {"perception": "#ff7f0e", "moll": "#1f77b4", "oracle": "#2ca02c"}
+    for mode, result in runs.items():
+        t = result.track
+        ax.plot(
+            t[:, 0],
+            t[:, 1],
+            color=colours.get(mode, "white"),
+            lw=1.6,
+            label=f"{mode}: {result.time_s:.0f} s, {result.distance_m:.0f} m, "
+            f"{result.interventions} int.",
+        )
+    ax.plot(*course.start, "wo", ms=7, mec="k")
+    ax.plot(*course.goal, "w*", ms=12, mec="k")
+    ax.set_xlabel("easting (m)")
+    ax.set_ylabel("northing (m)")
+    ax.set_title(f"course {course.index}: start ○ → goal ★", fontsize=10)
+    ax.legend(loc="lower left", fontsize=8, framealpha=0.85)
+    ax.ticklabel_format(useOffset=False, style="plain")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
