@@ -17,6 +17,7 @@ from rasterio.crs import CRS
 from rasterio.enums import Resampling
 from tqdm import tqdm
 
+from mollsvc.cli_experiments import add_experiment_commands
 from mollsvc.cli_missions import add_mission_commands
 from mollsvc.errors import MollsvcError
 from mollsvc.features import FeatureParams, FeatureSet
@@ -270,6 +271,7 @@ def build_parser(extra: Sequence[AddCommands] = ()) -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_scene_info)
 
     add_mission_commands(commands, common)
+    add_experiment_commands(commands, common)
 
     p = commands.add_parser(
         "sample", parents=[common], help="ingest the bundled sample scene and write previews"

@@ -16,13 +16,14 @@ from pathlib import Path
 
 import numpy as np
 import rasterio
+import rasterio.shutil
 import rasterio.warp
 from affine import Affine
 from pyproj import CRS as ProjCRS
 from pyproj.aoi import AreaOfInterest
 from pyproj.database import query_utm_crs_info
 from rasterio.crs import CRS
-from rasterio.enums import Resampling
+from rasterio.enums import ColorInterp, Resampling
 from rasterio.errors import NotGeoreferencedWarning, RasterioIOError
 from rasterio.transform import array_bounds
 from rasterio.vrt import WarpedVRT
@@ -193,6 +194,23 @@ def _band_names(src: _Source) -> tuple[str, ...]:
     return ("elevation",)
 
 
+def _without_alpha(path: Path, vrt: Path) -> Path:
+    """The input itself, or — when it tags a band as alpha (e.g. 4-band NAIP, whose 4th band
+    is near-infrared) — a VRT beside `vrt` that reads every band as data: imagery bands are
+    R, G, B[, NIR]; validity comes from nodata or the footprint, never from a band."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NotGeoreferencedWarning)
+        with rasterio.open(path) as ds:
+            if ColorInterp.alpha not in ds.colorinterp:
+                return Path(path)
+            rasterio.shutil.copy(ds, vrt, driver="VRT")
+    text = vrt.read_text().replace(
+        "<ColorInterp>Alpha</ColorInterp>", "<ColorInterp>Undefined</ColorInterp>"
+    )
+    vrt.write_text(text)
+    return vrt
+
+
 def _warp_layer(
     src: _Source,
     grid: GridSpec,
@@ -204,7 +222,8 @@ def _warp_layer(
     is_image = src.spec.kind in IMAGE_KINDS
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", NotGeoreferencedWarning)
-        ds = rasterio.open(src.spec.path)
+        source = _without_alpha(src.spec.path, out.with_suffix(".src.vrt"))
+        ds = rasterio.open(source)
     with ds:
         vrt_args: dict = dict(
             src_crs=src.crs,
@@ -241,6 +260,8 @@ def _warp_layer(
                 valid = vrt.dataset_mask(window=window) > 0 if is_image else None
                 writer.write(window, data, valid)
                 progress((i + 1) / len(blocks))
+    if source != Path(src.spec.path):
+        source.unlink(missing_ok=True)
     return Layer(src.spec.kind, out.name, src.spec.kind, bands, str(src.spec.path))
 
 

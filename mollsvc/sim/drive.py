@@ -173,8 +173,11 @@ def drive(
                     visited.append(here)
                 cells = pmap.plan(here, goal_cell)
                 path = None
-                if cells is not None:  # through cell centres, ending on the goal itself
-                    path = np.vstack([pmap.centre(cells)[1:-1], goal_xy[None]])
+                if cells is not None:
+                    # back to its own cell's centre first, so that it moves along grid
+                    # steps (a straight line from off-centre could cut a blocked corner),
+                    # then through cell centres, ending on the goal itself
+                    path = np.vstack([pmap.centre(cells)[:-1], goal_xy[None]])
                 planned_version = pmap.version
                 replans += 1
             next_plan = t + params.replan_s

@@ -33,6 +33,13 @@ DEFAULT_CLASS_COSTS: dict[str, float] = {
     "Water": COST_MAX,
     "water": COST_MAX,
     "impervious other": COST_MAX,
+    # Chesapeake land cover (../shared/data/chesapeake/legend.json)
+    "impervious (road)": 16.0,
+    "barren land": 32.0,
+    "low vegetation / field": 48.0,
+    "tree canopy / forest": 10000.0,
+    "impervious (other, incl. buildings)": COST_MAX,
+    "no data": COST_MAX,
 }
 """Ground-truth cost per class: road 16, unpaved/barren 32, low vegetation (and the Dubai
 "Unlabeled" open ground) 48, trees 10 000 (passable, crawling), buildings and water lethal."""
@@ -100,6 +107,46 @@ def classes_from_rgb_mask(
         code = tuple(int(v) for v in colour.strip("()").split(","))
         classes[(rgb == code).all(axis=-1)] = names.index(name)
     return classes, names
+
+
+def read_legend(path: Path, key: str | None = None) -> dict[str, str]:
+    """A legend JSON: {"(r, g, b)": class} for RGB masks or {"code": class} for label
+    rasters — at the top level, under `key`, or under the file's only object value."""
+    data = json.loads(Path(path).read_text())
+    if key is not None:
+        data = data[key]
+    elif not all(isinstance(v, str) for v in data.values()):
+        objects = [v for v in data.values() if isinstance(v, dict)]
+        if len(objects) != 1:
+            raise ValueError(f"{path}: give the legend's key (it holds several tables)")
+        data = objects[0]
+    return {str(k): str(v) for k, v in data.items()}
+
+
+def classes_from_label_raster(
+    path: Path, legend: dict[str, str]
+) -> tuple[NDArray[np.int16], list[str]]:
+    """Class indices from an integer label raster (first band) and {"code": class}."""
+    import rasterio
+
+    with rasterio.open(path) as ds:
+        codes = ds.read(1)
+    names = sorted(set(legend.values()))
+    classes = np.full(codes.shape, -1, np.int16)
+    for code, name in legend.items():
+        classes[codes == int(code)] = names.index(name)
+    if (classes < 0).any():
+        unknown = sorted(set(np.unique(codes[classes < 0]).tolist()))
+        raise ValueError(f"label codes {unknown} of {path} are not in the legend")
+    return classes, names
+
+
+def load_classes(path: Path, legend: dict[str, str]) -> tuple[NDArray[np.int16], list[str]]:
+    """Classes of a labelled scene: an RGB mask if the legend's keys are colours, else an
+    integer label raster."""
+    if all(k.strip().startswith("(") for k in legend):
+        return classes_from_rgb_mask(path, legend)
+    return classes_from_label_raster(path, legend)
 
 
 def sample_world(grid: GridSpec) -> World:
