@@ -68,9 +68,16 @@ def _scene(args: argparse.Namespace, service: MissionService):
 
 
 def _rgb(path) -> np.ndarray:
-    import rasterio
+    """The imagery as (rows, cols, 3) uint8 for plots (first three bands, stretched)."""
+    import warnings
 
-    with rasterio.open(path) as ds:
+    import rasterio
+    from rasterio.errors import NotGeoreferencedWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NotGeoreferencedWarning)
+        ds = rasterio.open(path)
+    with ds:
         data = ds.read(list(range(1, min(ds.count, 3) + 1)))
     if data.shape[0] < 3:
         data = np.repeat(data[:1], 3, axis=0)
