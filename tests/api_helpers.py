@@ -83,3 +83,17 @@ def push_batches(
 
 def make_app(data_dir: Path, **settings: object):
     return create_app(Settings(data_dir=data_dir, **settings))
+
+
+def wait_done(client, job_id: str, timeout: float = 120.0) -> dict:
+    """Poll GET /jobs/{id} until the job is final; asserts it is done; its record."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        record = client.get(f"/jobs/{job_id}").json()
+        if record["state"] in ("done", "failed"):
+            assert record["state"] == "done", record
+            return record
+        time.sleep(0.1)
+    raise AssertionError(f"job {job_id} did not finish in {timeout:.0f} s")

@@ -24,12 +24,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import scipy.fft
 from missions_helpers import feature_raster
 from PIL import Image
 from rasterio.crs import CRS
 from rasterio.windows import Window
 
 from mollsvc.alignment import (
+    DEFAULT_METHOD,
     METHODS,
     ShiftGrid,
     ShiftStats,
@@ -39,6 +41,7 @@ from mollsvc.alignment import (
     search_alignment,
     shift_statistics,
 )
+from mollsvc.alignment.kernels import runs_stats
 from mollsvc.costs import to_log_cost
 from mollsvc.features import FeatureParams
 from mollsvc.learning import SufficientStats, log_evidence
@@ -243,28 +246,100 @@ def test_examples_without_features_at_some_shift_are_dropped_for_every_shift(
     np.testing.assert_allclose(stats.log_evidence(ALPHA, NOISE_VAR), evidence, rtol=0, atol=1e-8)
 
 
-def test_blocks_of_shifts_and_parts_of_the_examples_combine_to_the_whole(scene):
+@pytest.mark.parametrize("method", METHODS)
+def test_blocks_of_shifts_and_parts_of_the_examples_combine_to_the_whole(scene, method):
+    """Blocks of shifts in any order (for "runs" and "fft": parts of several grid rows),
+    whole grid rows, and halves of the examples."""
     grid = ShiftGrid.from_metres(scene.grid.resolution, 2.0)
     rows, cols, y = random_examples(3, (-3, 60), (400, 470), 2000)
     read = window_reader(scene)
-    whole = shift_statistics(read, rows, cols, y, grid, quantum=FEATURE_SCALE)
-    blocks = [
-        shift_statistics(read, rows, cols, y, grid, shift_indices=idx, method="gather")
-        for idx in np.array_split(np.random.default_rng(0).permutation(grid.size), 3)
-    ]
-    halves = [
-        shift_statistics(read, rows[part], cols[part], y[part], grid, quantum=FEATURE_SCALE)
-        for part in (slice(0, 700), slice(700, None))
-    ]
-    for parts in (blocks, halves):
-        combined = combine_shift_stats(parts)
-        np.testing.assert_array_equal(combined.indices, np.arange(grid.size))
-        np.testing.assert_allclose(combined.G, whole.G, rtol=1e-12, atol=1e-9)
-        np.testing.assert_allclose(combined.b, whole.b, rtol=1e-12, atol=1e-9)
+
+    def stats(part=slice(None), shifts=None):
+        return shift_statistics(
+            read,
+            rows[part],
+            cols[part],
+            y[part],
+            grid,
+            shift_indices=shifts,
+            method=method,
+            quantum=FEATURE_SCALE,
+        )
+
+    whole = stats()
+    scattered = np.array_split(np.random.default_rng(0).permutation(grid.size), 3)
+    grid_rows = np.array_split(np.arange(grid.size).reshape(grid.shape), 4)
+    parts = {
+        "scattered shifts": [stats(shifts=idx) for idx in scattered],
+        "grid rows": [stats(shifts=block.ravel()) for block in grid_rows],
+        "examples": [stats(part) for part in (slice(0, 700), slice(700, None))],
+    }
+    for name, blocks in parts.items():
+        combined = combine_shift_stats(blocks)
+        np.testing.assert_array_equal(combined.indices, np.arange(grid.size), err_msg=name)
+        np.testing.assert_allclose(combined.G, whole.G, rtol=1e-12, atol=1e-9, err_msg=name)
+        np.testing.assert_allclose(combined.b, whole.b, rtol=1e-12, atol=1e-9, err_msg=name)
         assert (combined.n, combined.n_dropped) == (whole.n, whole.n_dropped)
-        assert whole.n_dropped > 0
+    assert whole.n_dropped > 0
     with pytest.raises(ValueError, match="different example sets"):
-        combine_shift_stats([blocks[0], halves[0]])
+        combine_shift_stats([parts["scattered shifts"][0], parts["examples"][0]])
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_long_runs_columns_stacked_duplicates_and_lone_examples_equal_a_refit(
+    scene, features, method
+):
+    """Runs longer than a chunk (cut into pieces), a column (runs of one cell), a block
+    with three examples on every cell, and a lone example; with one FFT worker and with two
+    ("runs" then computes G in a thread beside the FFTs)."""
+    grid = ShiftGrid.from_metres(scene.grid.resolution, 2.0)
+    line = (np.full(160, 300), np.arange(400, 560))
+    column = (np.arange(250, 330), np.full(80, 600))
+    block = tuple(np.repeat(a.ravel(), 3) for a in np.mgrid[200:205, 450:455])
+    lone = (np.array([420]), np.array([700]))
+    rows, cols = (np.concatenate(a) for a in zip(line, column, block, lone, strict=True))
+    y = np.random.default_rng(6).normal(4.0, 1.5, len(rows))
+    evidence, G, b, kept = refit_per_shift(features, rows, cols, y, grid)
+    assert kept.all()
+    for workers in (1, 2):
+        with scipy.fft.set_workers(workers):
+            stats = shift_statistics(
+                window_reader(scene),
+                rows,
+                cols,
+                y,
+                grid,
+                method=method,
+                quantum=FEATURE_SCALE,
+                chunk_cells=30,
+            )
+        assert stats.n == len(y)
+        np.testing.assert_allclose(stats.G, G, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(stats.b, b, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(
+            stats.log_evidence(ALPHA, NOISE_VAR), evidence, rtol=0, atol=1e-8
+        )
+
+
+@pytest.mark.parametrize("total", [133_000, 140_000])
+def test_runs_sums_are_exact_on_both_sides_of_the_int32_limit(total):
+    """Σ counts · q_max² just below 2³¹ (summed in int32) and above it (in float64): the
+    Gram sums equal the integer sums, with every feature at ±127 so G's diagonal nears the
+    limit."""
+    rng = np.random.default_rng(7)
+    margin, k, box = 3, 5, (4, 9)
+    data = 127.0 * rng.choice([-1.0, 1.0], (k, box[0] + 2 * margin, box[1] + 2 * margin))
+    counts = np.zeros(box, np.int64)
+    counts[1, 2:7] = counts[3, 0:9:2] = 1
+    counts[1, 2] += total - counts.sum()
+    lags = np.arange(2 * margin + 1)
+    G, _ = runs_stats(data, counts, np.zeros(box), lags, lags, exact=True)
+    q = data.astype(np.int64)
+    for a, b in itertools.product(lags, lags):
+        x = q[:, a : a + box[0], b : b + box[1]].reshape(k, -1)
+        want = (x * counts.reshape(-1)) @ x.T
+        np.testing.assert_array_equal(G[a, b], want)
+    assert np.all(np.diagonal(G, axis1=-2, axis2=-1) == total * 127**2)
 
 
 def test_progress_is_reported_after_every_chunk_up_to_one(scene):
@@ -299,7 +374,7 @@ def drive(scene):
     return rows[ok], cols[ok], y0[ok], y[ok]
 
 
-def run_search(scene, rows, cols, y, method: str = "fft"):
+def run_search(scene, rows, cols, y, method: str = DEFAULT_METHOD):
     return search_alignment(
         window_reader(scene),
         rows,
@@ -360,15 +435,18 @@ def test_a_mission_applying_the_found_offset_learns_the_statistics_the_search_ma
     assert math.isclose(evidence, result.surface.max(), rel_tol=1e-6)
 
 
-def test_both_methods_find_the_same_surface(scene, drive):
+def test_every_method_finds_the_same_surface(scene, drive):
     rows, cols, _, y = drive
     pick = slice(0, None, 7)  # a seventh of the swath keeps the gather method quick
-    fft, gather = (run_search(scene, rows[pick], cols[pick], y[pick], m) for m in METHODS)
-    np.testing.assert_allclose(fft.surface, gather.surface, rtol=1e-11)
-    assert fft.best_cells == gather.best_cells
-    np.testing.assert_allclose(
-        (fft.best.east_m, fft.best.north_m), (gather.best.east_m, gather.best.north_m), atol=1e-9
-    )
+    first, *others = (run_search(scene, rows[pick], cols[pick], y[pick], m) for m in METHODS)
+    for other in others:
+        np.testing.assert_allclose(other.surface, first.surface, rtol=1e-11)
+        assert other.best_cells == first.best_cells
+        np.testing.assert_allclose(
+            (other.best.east_m, other.best.north_m),
+            (first.best.east_m, first.best.north_m),
+            atol=1e-9,
+        )
 
 
 # --- the peak refinement -----------------------------------------------------------------

@@ -4,7 +4,6 @@ sample imagery is recovered, the files read back, and applying it relearns the m
 from __future__ import annotations
 
 import io
-import time
 
 import numpy as np
 import pytest
@@ -13,7 +12,7 @@ from fastapi.testclient import TestClient
 from PIL import Image
 
 from mollsvc.service.missions import shift_cells
-from tests.api_helpers import make_app, truth_cost
+from tests.api_helpers import make_app, truth_cost, wait_done
 
 SCENE = "dubai-sample"
 TRUE_OFFSET = (-3.85, 4.9)  # the imagery is 3.85 m west and 4.9 m north of the vehicle frame
@@ -59,17 +58,6 @@ def drive(client, grid, offset) -> str:
         )
         assert r.status_code == 200, r.text
     return mission
-
-
-def wait_done(client, job_id: str, timeout: float = 120.0) -> dict:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        record = client.get(f"/jobs/{job_id}").json()
-        if record["state"] in ("done", "failed"):
-            assert record["state"] == "done", record
-            return record
-        time.sleep(0.1)
-    raise AssertionError(f"job {job_id} did not finish")
 
 
 def search(client, mission: str) -> dict:

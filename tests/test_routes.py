@@ -4,7 +4,6 @@ same grids (a real cost map from the sample scene's labels, and a mission's prio
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +15,7 @@ from rasterio.windows import Window
 from skimage.graph import MCP_Geometric
 
 from mollsvc.service.routes import CostSource, CostSpec
-from tests.api_helpers import make_app, push_batches, truth_cost
+from tests.api_helpers import make_app, push_batches, truth_cost, wait_done
 from tests.test_planning import mcp_cost_to_go
 
 SCENE = "dubai-sample"
@@ -54,17 +53,6 @@ def cost_tif(grid, tmp_path_factory) -> Path:
     return path
 
 
-def wait_done(client, job: dict, timeout: float = 120.0) -> dict:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        record = client.get(f"/jobs/{job['id']}").json()
-        if record["state"] in ("done", "failed"):
-            assert record["state"] == "done", record
-            return record["result"]
-        time.sleep(0.1)
-    raise AssertionError(f"job {job['id']} did not finish")
-
-
 def mcp_cost(cost: np.ndarray, start, goal, connectivity: int, res: float) -> float:
     """MCP_Geometric's least cost from start to goal (16-connected: see test_planning)."""
     if connectivity == 8:
@@ -95,7 +83,7 @@ def test_route_on_a_cost_raster_equals_mcp_geometric(client, grid, cost_tif, con
     }
     r = client.post("/routes", json=body)
     assert r.status_code == 202, r.text
-    result = wait_done(client, r.json())
+    result = wait_done(client, r.json()["id"])["result"]
     FeatureCollection.model_validate(result)  # RFC 7946 structure
     cost = truth_cost()
     features = result["features"]
@@ -124,7 +112,7 @@ def test_geojson_waypoints_in_lon_lat_and_the_cost_to_go_raster(client, grid, co
     line = {"type": "LineString", "coordinates": np.stack([lon, lat], 1).tolist()}
     body = {"waypoints": line, "cost_raster": raster, "cost_to_go": True}
     job = client.post("/routes", json=body).json()
-    result = wait_done(client, job)
+    result = wait_done(client, job["id"])["result"]
     leg = result["features"][0]["properties"]
     want = mcp_cost(truth_cost(), ROUTE_CELLS[0], ROUTE_CELLS[1], 8, grid.resolution)
     assert leg["cost"] == pytest.approx(want, rel=1e-9)
@@ -155,7 +143,7 @@ def test_route_on_a_mission_prior_with_risk(client, grid):
         "risk": 1.0,
         "default_cost": 500.0,
     }
-    result = wait_done(client, client.post("/routes", json=body).json())
+    result = wait_done(client, client.post("/routes", json=body).json()["id"])["result"]
     service = client.app.state.service
     source = CostSource(
         service, CostSpec(mission=mission, risk=1.0, default_cost=500.0, connectivity=8)

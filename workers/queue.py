@@ -183,13 +183,17 @@ class JobQueue:
             self.store.requeue(job_id, f"retrying in {delay:.0f} s after: {detail}", idx)
             raise RetryTask(detail, delay=delay) from exc
 
+    def _load(self, job_id: str, attempts: int | None = None):
+        """(handler, params, context, run count) of a job about to run a task."""
+        row = self.store.row(job_id)
+        runs = row.attempts if attempts is None else attempts
+        params = self.store.get(job_id)["params"]
+        return self.kind(row.kind), params, self._context(job_id, runs), runs
+
     def _task_job(self, job_id: str) -> None:
         if not self.store.start(job_id, "main"):
             return
-        row = self.store.row(job_id)
-        handler = self.kind(row.kind)
-        params = self.store.get(job_id)["params"]
-        ctx = self._context(job_id, row.attempts)
+        handler, params, ctx, runs = self._load(job_id)
 
         def body() -> None:
             progress = self._progress(job_id)
@@ -202,7 +206,7 @@ class JobQueue:
             if not pending and self.store.claim_finish(job_id):
                 self._finish_job(job_id)
 
-        self._guard(job_id, row.attempts, None, body)
+        self._guard(job_id, runs, None, body)
 
     def _task_chunk(self, job_id: str, idx: int) -> None:
         started = self.store.start_chunk(job_id, idx)
@@ -210,11 +214,8 @@ class JobQueue:
             if self.store.claim_finish(job_id):  # a crash may have left the finish unqueued
                 self._finish_job(job_id)
             return
-        row = self.store.row(job_id)
-        handler = self.kind(row.kind)
-        params = self.store.get(job_id)["params"]
         chunk, attempts = started
-        ctx = self._context(job_id, attempts)
+        handler, params, ctx, _ = self._load(job_id, attempts)
 
         def body() -> None:
             payload = handler.chunk(ctx, params, chunk, lambda f, m: None)
@@ -227,16 +228,13 @@ class JobQueue:
     def _task_finish(self, job_id: str) -> None:
         if not self.store.start(job_id, "finish"):
             return
-        row = self.store.row(job_id)
-        handler = self.kind(row.kind)
-        params = self.store.get(job_id)["params"]
-        ctx = self._context(job_id, row.attempts)
+        handler, params, ctx, runs = self._load(job_id)
 
         def body() -> None:
             payloads = self.store.chunk_payloads(job_id)
             self.store.finish(job_id, handler.finish(ctx, params, payloads, self._progress(job_id)))
 
-        self._guard(job_id, row.attempts, None, body)
+        self._guard(job_id, runs, None, body)
 
     # --- dead workers -------------------------------------------------------------------------
 
