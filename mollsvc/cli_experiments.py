@@ -16,7 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mollsvc.service.missions import MissionService
+from mollsvc.service.missions import Hyperparameters, MissionService
 from mollsvc.service.scenes import ingest, register_sample_scene
 from mollsvc.sim.courses import draw_courses
 from mollsvc.sim.table1 import format_table, plot_course, run_table1, summary, write_report
@@ -25,19 +25,30 @@ from mollsvc.sim.world import load_classes, read_legend, sample_world, world_fro
 from tiles.ingest import AssignedGeoref, InputRaster
 
 
-def _scene(args: argparse.Namespace, service: MissionService):
-    """(scene name, world, RGB image) of the experiment's labelled scene."""
+def _scene(
+    args: argparse.Namespace,
+    service: MissionService,
+    image: str | None = None,
+    labels: str | None = None,
+    name: str | None = None,
+    featureset=None,
+):
+    """(scene name, world, RGB image) of a labelled scene given as files (default: the
+    experiment's own --image/--labels; without them the bundled sample). `featureset`:
+    apply that feature set instead of fitting one."""
     from mollsvc.cli import UsageError, _parse_crs, _parse_origin
 
-    if args.image is None:
+    image = image if image is not None else args.image
+    labels = labels if labels is not None else args.labels
+    if image is None:
         name = register_sample_scene(service.scenes)
         grid = service.scenes.open(name).grid
         from mollsvc.sample import sample_scene
 
         return name, sample_world(grid), _rgb(sample_scene().image)
-    if args.labels is None or args.legend is None:
+    if labels is None or args.legend is None:
         raise UsageError("--image needs --labels and --legend")
-    name = args.name or Path(args.image).stem
+    name = name or args.name or Path(image).stem
     if not service.scenes.exists(name):
         assigned = None
         if args.pixel_size is not None:
@@ -48,12 +59,13 @@ def _scene(args: argparse.Namespace, service: MissionService):
         ingest(
             service.scenes,
             name,
-            [InputRaster("image", Path(args.image))],
+            [InputRaster("image", Path(image))],
             assigned=assigned,
             crs=_parse_crs(args.crs) if assigned is None else None,
+            featureset=featureset,
         )
     grid = service.scenes.open(name).grid
-    classes, names = load_classes(Path(args.labels), read_legend(args.legend, args.legend_key))
+    classes, names = load_classes(Path(labels), read_legend(args.legend, args.legend_key))
     if classes.shape != grid.shape:
         raise UsageError(
             f"the labels are {classes.shape[0]}×{classes.shape[1]}, the scene grid "
@@ -64,7 +76,7 @@ def _scene(args: argparse.Namespace, service: MissionService):
         world = world_from_classes(grid, classes, names, costs)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    return name, world, _rgb(args.image)
+    return name, world, _rgb(image)
 
 
 def _rgb(path) -> np.ndarray:
@@ -125,15 +137,81 @@ def _cmd_table1(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_experiment_commands(
-    commands: argparse._SubParsersAction, common: argparse.ArgumentParser
-) -> None:
-    experiment = commands.add_parser(
-        "experiment", help="simulated experiments on labelled scenes"
-    ).add_subparsers(dest="experiment_command", required=True)
-    p = experiment.add_parser(
-        "table1", parents=[common], help="perception-only vs MOLL vs oracle on seeded courses"
+def _cmd_learning_curve(args: argparse.Namespace) -> int:
+    from mollsvc.cli import UsageError
+    from mollsvc.costs import to_log_cost
+    from mollsvc.sim import learning_curve as lc
+    from mollsvc.sim.world import DEFAULT_CLASS_COSTS
+
+    service = MissionService.open(args.data_dir, args.database_url, args.cache_mb << 20)
+    name, world, _ = _scene(args, service)
+    fs_id = service.scenes.open(name).manifest["default_feature_set"]
+    features = lc.scene_features(service, name, fs_id)
+    truth = to_log_cost(world.cost)
+    hyper = Hyperparameters()  # what moll_curve's mission learns with
+    noise_var = hyper.sigma_l**2 + hyper.sigma_g**2
+    report: dict = {"scene": name, "feature_set": fs_id, "seed": args.seed}
+    rng = np.random.default_rng(args.seed)
+    costs = json.loads(Path(args.class_costs).read_text()) if args.class_costs else None
+    table = costs or DEFAULT_CLASS_COSTS
+    training = []
+    featureset = service.featuresets.load(fs_id)
+    for i, (image, labels) in enumerate(args.train or []):
+        train_name, train_world, _ = _scene(
+            args, service, image, labels, f"{name}-train-{i}", featureset
+        )
+        train_features = lc.scene_features(service, train_name, fs_id)
+        training.append(lc.labelled_sample(train_features, train_world, 20_000, rng))
+    everywhere = np.ones(world.grid.shape, bool)
+    report["oracle_mae"] = lc.mae(
+        lc.oracle_log_cost(features, truth, float(np.mean(hyper.alpha)), noise_var),
+        truth,
+        everywhere,
     )
+    report["constant_mae"] = lc.mae(np.full_like(truth, np.median(truth)), truth, everywhere)
+    report["hand_trained_mae"] = None
+    if training:
+        predicted = lc.hand_trained_log_cost(training, features, table, args.seed)
+        report["hand_trained_mae"] = lc.mae(predicted, truth, everywhere)
+        report["hand_trained_scenes"] = [img for img, _ in args.train]
+    try:
+        courses = draw_courses(world, 50, seed=args.seed, min_distance_m=args.min_distance)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    curve, mission = lc.moll_curve(
+        service, name, world, courses, every_s=args.every, max_time_s=args.minutes * 60
+    )
+    report.update(mission=mission, **curve.__dict__)
+    if report["hand_trained_mae"] is not None:
+        report["moll_below_hand_trained_after_s"] = lc.first_time_below(
+            curve, report["hand_trained_mae"]
+        )
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{name}-learning-curve.json").write_text(json.dumps(report, indent=1))
+    lc.plot_curve(report, out / f"{name}-learning-curve.png")
+    if args.json:
+        json.dump(report, sys.stdout, indent=1)
+        print()
+        return 0
+    print(f"learning curve on {name} ({args.minutes:g} min of driving, MAE of ln cost)")
+    print(
+        f"  oracle batch fit {report['oracle_mae']:.3f}; constant map {report['constant_mae']:.3f}"
+    )
+    if report["hand_trained_mae"] is not None:
+        print(f"  hand-trained MLP ({len(training)} other scenes) {report['hand_trained_mae']:.3f}")
+        below = report["moll_below_hand_trained_after_s"]
+        print(
+            "  MOLL below the hand-trained map after "
+            + (f"{below / 60:.1f} min" if below is not None else "— (not within the run)")
+        )
+    for t, m in zip(curve.times_s, curve.moll_mae, strict=True):
+        print(f"  {t / 60:5.1f} min  MOLL {m:.3f}")
+    print(f"results: {out}/{name}-learning-curve.json, .png")
+    return 0
+
+
+def _scene_options(p: argparse.ArgumentParser) -> None:
     scene = p.add_argument_group("labelled scene (default: the bundled sample)")
     scene.add_argument("--image", help="imagery")
     scene.add_argument("--labels", help="label raster or RGB-coded mask, same pixel grid")
@@ -144,9 +222,42 @@ def add_experiment_commands(
     scene.add_argument("--pixel-size", type=float, help="assigned grid: pixel size (m)")
     scene.add_argument("--origin", help="assigned grid: x,y of the upper-left corner (m)")
     scene.add_argument("--crs", help="assigned grid CRS, e.g. EPSG:32640")
+
+
+def add_experiment_commands(
+    commands: argparse._SubParsersAction, common: argparse.ArgumentParser
+) -> None:
+    experiment = commands.add_parser(
+        "experiment", help="simulated experiments on labelled scenes"
+    ).add_subparsers(dest="experiment_command", required=True)
+    p = experiment.add_parser(
+        "table1", parents=[common], help="perception-only vs MOLL vs oracle on seeded courses"
+    )
+    _scene_options(p)
     p.add_argument("--courses", type=int, default=10)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--min-distance", type=float, default=150.0, help="m")
     p.add_argument("--max-distance", type=float, default=float("inf"), help="m")
     p.add_argument("--out", default="experiments", help="folder for JSON and plots")
     p.set_defaults(func=_cmd_table1)
+
+    p = experiment.add_parser(
+        "learning-curve",
+        parents=[common],
+        help="MAE of the prior vs driving time: MOLL, a hand-trained MLP, the oracle fit",
+    )
+    _scene_options(p)
+    p.add_argument(
+        "--train",
+        nargs=2,
+        action="append",
+        metavar=("IMAGE", "LABELS"),
+        help="another labelled scene (same legend and grid options) for the hand-trained "
+        "baseline; repeat for more",
+    )
+    p.add_argument("--minutes", type=float, default=10.0, help="driving time (min)")
+    p.add_argument("--every", type=float, default=20.0, help="score every … s of driving")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--min-distance", type=float, default=150.0, help="course length ≥ (m)")
+    p.add_argument("--out", default="experiments", help="folder for JSON and plots")
+    p.set_defaults(func=_cmd_learning_curve)

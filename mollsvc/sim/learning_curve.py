@@ -1,0 +1,194 @@
+"""The learning curve: log-scale MAE of the prior map against ground truth vs driving time.
+
+Three maps of one scene, scored on the cells the vehicle has not sensed yet (and that
+have features): MOLL online (the mission's prior while the vehicle drives seeded courses
+one after another); a hand-trained baseline — a one-hidden-layer neural network
+(scikit-learn MLP) trained on labelled pixels of *other* scenes in the same feature
+space, mapping features → class → cost, as the seed's human-supervised system did; and
+the oracle batch fit — the same linear model fitted on every cell of this scene (the best
+these features allow a linear map to do).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from rasterio.windows import Window
+
+from mollsvc.costs import to_log_cost
+from mollsvc.learning import SufficientStats
+from mollsvc.service.features import feature_layer_name
+from mollsvc.service.missions import MissionService
+from mollsvc.sim.courses import Course
+from mollsvc.sim.drive import DriveParams, drive
+from mollsvc.sim.perception import Perception, Sensor
+from mollsvc.sim.transport import InProcessClient
+from mollsvc.sim.world import World
+
+
+@dataclass
+class LabelledFeatures:
+    """Features (n, k) and class names (n,) of labelled pixels of one training scene."""
+
+    X: NDArray[np.float64]
+    classes: NDArray[np.str_]
+
+
+@dataclass
+class Curve:
+    times_s: list[float] = field(default_factory=list)
+    moll_mae: list[float] = field(default_factory=list)
+    unsensed_cells: list[int] = field(default_factory=list)
+
+
+def scene_features(service: MissionService, scene: str, featureset_id: str) -> NDArray:
+    """(rows, cols, k) features of a whole scene, NaN where it has none."""
+    sc = service.scenes.open(scene)
+    values = sc.reader(feature_layer_name(featureset_id)).read_values(
+        Window(0, 0, sc.grid.width, sc.grid.height)
+    )
+    data = np.moveaxis(np.ma.getdata(values).astype(np.float64), 0, -1)
+    data[np.ma.getmaskarray(values).any(axis=0)] = np.nan
+    return data
+
+
+def labelled_sample(
+    features: NDArray, world: World, n: int, rng: np.random.Generator
+) -> LabelledFeatures:
+    """Up to n labelled pixels (features, class name) drawn uniformly from a scene."""
+    ok = np.flatnonzero(np.isfinite(features).all(axis=-1).ravel())
+    take = rng.choice(ok, min(n, len(ok)), replace=False)
+    names = np.asarray(world.class_names)[world.classes.ravel()[take]]
+    return LabelledFeatures(features.reshape(-1, features.shape[-1])[take], names)
+
+
+def hand_trained_log_cost(
+    training: list[LabelledFeatures],
+    features: NDArray,
+    class_costs: dict[str, float],
+    seed: int = 0,
+) -> NDArray[np.float64]:
+    """ln cost (rows, cols) predicted by an MLP (one hidden layer of 32) trained on other
+    scenes' labelled pixels: features → class → the class's cost."""
+    from sklearn.neural_network import MLPClassifier
+
+    X = np.concatenate([t.X for t in training])
+    y = np.concatenate([t.classes for t in training])
+    model = MLPClassifier(hidden_layer_sizes=(32,), max_iter=300, random_state=seed)
+    model.fit(X, y)
+    flat = features.reshape(-1, features.shape[-1])
+    ok = np.isfinite(flat).all(axis=1)
+    out = np.full(len(flat), np.nan)
+    predicted = model.predict(flat[ok])
+    out[ok] = to_log_cost(np.array([class_costs[c] for c in predicted]))
+    return out.reshape(features.shape[:2])
+
+
+def oracle_log_cost(
+    features: NDArray, true_log_cost: NDArray, alpha: float, noise_var: float
+) -> NDArray[np.float64]:
+    """ln cost of the linear model fitted on every cell of the scene (posterior mean)."""
+    flat = features.reshape(-1, features.shape[-1])
+    ok = np.isfinite(flat).all(axis=1)
+    stats = SufficientStats.zeros(flat.shape[1]).learn(flat[ok], true_log_cost.ravel()[ok])
+    lam = stats.G / noise_var + alpha * np.eye(stats.k)
+    beta = np.linalg.solve(lam, stats.b / noise_var)
+    out = np.full(len(flat), np.nan)
+    out[ok] = flat[ok] @ beta
+    return out.reshape(features.shape[:2])
+
+
+def mae(predicted: NDArray, truth: NDArray, where: NDArray[np.bool_]) -> float:
+    ok = where & np.isfinite(predicted)
+    return float(np.mean(np.abs(predicted[ok] - truth[ok]))) if ok.any() else float("nan")
+
+
+def moll_curve(
+    service: MissionService,
+    scene: str,
+    world: World,
+    courses: list[Course],
+    *,
+    every_s: float = 20.0,
+    max_time_s: float = 600.0,
+    params: DriveParams | None = None,
+    perception: Perception | None = None,
+) -> tuple[Curve, str]:
+    """MOLL's MAE on not-yet-sensed cells every `every_s` of driving, over the courses
+    driven one after another by one mission until `max_time_s`; and the mission id."""
+    mission = service.create_mission(scene).id
+    client = InProcessClient(service, mission)
+    sensor = Sensor(world, perception or Perception())
+    sensed = np.zeros(world.grid.shape, bool)
+    truth = to_log_cost(world.cost)
+    grid = world.grid
+    curve = Curve()
+    offset = [0.0]
+
+    def score(t: float) -> None:
+        p = service.predict(mission, Window(0, 0, grid.width, grid.height))
+        curve.times_s.append(round(t, 1))
+        curve.moll_mae.append(mae(p.mu.astype(np.float64), truth, ~sensed))
+        curve.unsensed_cells.append(int((~sensed).sum()))
+
+    score(0.0)
+    next_score = [every_s]
+
+    def on_tick(t: float, pos) -> None:
+        rows, cols, _ = sensor.cells(pos[0], pos[1])
+        sensed[rows, cols] = True
+        if offset[0] + t >= next_score[0]:
+            score(offset[0] + t)
+            next_score[0] += every_s
+
+    base = params or DriveParams()
+    for course in courses:
+        left = max_time_s - offset[0]
+        if left <= 0:
+            break
+        run_params = DriveParams(**{**base.__dict__, "max_time_s": left})
+        result = drive(
+            world,
+            course.start,
+            course.goal,
+            "moll",
+            client=client,
+            params=run_params,
+            perception=perception,
+            seed=course.index,
+            on_tick=on_tick,
+        )
+        offset[0] += result.time_s
+    return curve, mission
+
+
+def first_time_below(curve: Curve, level: float) -> float | None:
+    """The first scored driving time at which MOLL's MAE is below `level`."""
+    for t, m in zip(curve.times_s, curve.moll_mae, strict=True):
+        if m < level:
+            return t
+    return None
+
+
+def plot_curve(report: dict, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=110)
+    minutes = np.asarray(report["times_s"]) / 60.0
+    ax.plot(minutes, report["moll_mae"], "-o", ms=3, label="MOLL online")
+    if report.get("hand_trained_mae") is not None:
+        ax.axhline(report["hand_trained_mae"], color="C1", ls="--", label="hand-trained MLP")
+    ax.axhline(report["oracle_mae"], color="C2", ls=":", label="oracle batch fit (linear)")
+    ax.axhline(report["constant_mae"], color="0.5", ls="-.", lw=1, label="constant map")
+    ax.set_xlabel("driving time (min)")
+    ax.set_ylabel("log-scale MAE on unsensed cells (ln cost)")
+    ax.set_title(f"learning curve — {report['scene']}", fontsize=10)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

@@ -1,0 +1,63 @@
+"""The experiment commands on small real inputs write valid JSON and PNG plots."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from PIL import Image
+
+from api.cli import main
+
+
+def test_table1_on_the_sample_scene(tmp_path, capsys):
+    out = tmp_path / "out"
+    argv = ["experiment", "table1", "--data-dir", str(tmp_path / "data"), "--out", str(out)]
+    assert main([*argv, "--courses", "1", "--min-distance", "80", "--max-distance", "120"]) == 0
+    printed = capsys.readouterr().out
+    assert "time (s, median)" in printed
+    report = json.loads((out / "table1.json").read_text())
+    assert report["scene"] == "dubai-sample" and len(report["courses"]) == 1
+    assert {"perception", "moll", "oracle"} <= report["median"].keys()
+    with Image.open(out / "dubai-sample-course-0.png") as image:
+        assert image.format == "PNG"
+
+
+def test_learning_curve_with_a_hand_trained_baseline_from_another_scene(
+    tmp_path, capsys, shared_data
+):
+    tile = shared_data / "dubai" / "tile_5"
+    if not tile.is_dir():
+        pytest.skip(f"{tile} not found")
+    out = tmp_path / "out"
+    argv = [
+        "experiment",
+        "learning-curve",
+        "--data-dir",
+        str(tmp_path / "data"),
+        "--out",
+        str(out),
+        "--legend",
+        str(shared_data / "dubai" / "legend.json"),
+        "--pixel-size",
+        "0.5",
+        "--origin",
+        "300000,2700000",
+        "--crs",
+        "EPSG:32640",
+        "--train",
+        str(tile / "images" / "image_part_001.jpg"),
+        str(tile / "masks" / "image_part_001.png"),
+        "--minutes",
+        "0.5",
+        "--every",
+        "10",
+    ]
+    assert main(argv) == 0
+    report = json.loads((out / "dubai-sample-learning-curve.json").read_text())
+    assert report["times_s"][0] == 0 and len(report["times_s"]) == len(report["moll_mae"]) >= 3
+    assert 0 < report["oracle_mae"] < report["constant_mae"]
+    assert report["hand_trained_mae"] > 0
+    with Image.open(out / "dubai-sample-learning-curve.png") as image:
+        assert image.format == "PNG"
+    assert "MOLL" in capsys.readouterr().out
