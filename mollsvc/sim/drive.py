@@ -89,6 +89,7 @@ class RunResult:
     stuck_events: int
     replans: int
     track: NDArray[np.float64] = field(repr=False)
+    """Positions (n, 2) x, y each tick; a NaN row where the operator moved the vehicle."""
     visited: NDArray[np.int64] = field(repr=False)
     """Planning cells (n, 2) whose centres the vehicle passed, in order, from the start's."""
 
@@ -195,12 +196,14 @@ def drive(
             pmap.mark_lethal(*pos)
             distance -= math.dist(pos, safe)
             pos, path = safe, None
+            track.append(np.full(2, np.nan))  # the operator moved it: break the track
         d = remaining[pmap.cell_of(*pos)]
         if d < best_dist - 1.0:
             best_dist, best_pose, best_t = d, pos.copy(), t
         elif t - best_t >= params.stuck_s:
             stuck_events += 1
             pos, path, best_t = best_pose.copy(), None, t
+            track.append(np.full(2, np.nan))
             pmap.reveal(world.cost, pos[0], pos[1], params.guide_radius_m)
         track.append(pos.copy())
         if on_tick is not None:

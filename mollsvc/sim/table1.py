@@ -172,7 +172,7 @@ def plot_course(
     colours = {"perception": "#ff3b1f", "moll": "#00c8ff", "oracle": "#ffe100"}
     tracks = np.vstack([r.track for r in runs.values()])
     pad = 30.0
-    (x0, y0), (x1, y1) = tracks.min(axis=0) - pad, tracks.max(axis=0) + pad
+    (x0, y0), (x1, y1) = np.nanmin(tracks, axis=0) - pad, np.nanmax(tracks, axis=0) + pad
     for mode, result in runs.items():
         t = result.track
         ax.plot(
