@@ -181,7 +181,12 @@ def _cmd_learning_curve(args: argparse.Namespace) -> int:
     curve, mission = lc.moll_curve(
         service, name, world, courses, every_s=args.every, max_time_s=args.minutes * 60
     )
-    report.update(mission=mission, **curve.__dict__)
+    report.update(
+        mission=mission,
+        times_s=curve.times_s,
+        moll_mae=curve.moll_mae,
+        unsensed_cells=curve.unsensed_cells,
+    )
     if report["hand_trained_mae"] is not None:
         report["moll_below_hand_trained_after_s"] = lc.first_time_below(
             curve, report["hand_trained_mae"]
@@ -208,6 +213,67 @@ def _cmd_learning_curve(args: argparse.Namespace) -> int:
     for t, m in zip(curve.times_s, curve.moll_mae, strict=True):
         print(f"  {t / 60:5.1f} min  MOLL {m:.3f}")
     print(f"results: {out}/{name}-learning-curve.json, .png")
+    return 0
+
+
+def _cmd_alignment(args: argparse.Namespace) -> int:
+    from rasterio.windows import Window
+
+    from mollsvc.costs import to_log_cost
+    from mollsvc.service.alignment import align_mission, result_json, surface_png
+    from mollsvc.sim import learning_curve as lc
+    from mollsvc.sim.world import misregistered
+
+    service = MissionService.open(args.data_dir, args.database_url, args.cache_mb << 20)
+    name, imagery_world, _ = _scene(args, service)
+    shift = (-args.west, args.north)
+    world = misregistered(imagery_world, shift)  # what the vehicle meets on the ground
+    courses = draw_courses(world, 50, seed=args.seed, min_distance_m=args.min_distance)
+    curve, mission = lc.moll_curve(
+        service, name, world, courses, every_s=1e9, max_time_s=args.minutes * 60
+    )
+    grid = world.grid
+    truth = to_log_cost(world.cost)
+    unsensed = ~curve.sensed
+
+    def prior_mae() -> float:
+        p = service.predict(mission, Window(0, 0, grid.width, grid.height))
+        return lc.mae(p.mu.astype(np.float64), truth, unsensed)
+
+    before = prior_mae()
+    result, base = align_mission(service, mission)
+    found = result_json(result, base)
+    service.apply_offset(mission, *found["best_offset_m"])
+    after = prior_mae()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    step = result.grid.step_m
+    error = np.subtract(found["best_offset_on_grid_m"], shift)
+    report = {
+        "scene": name,
+        "imposed_offset_m": list(shift),
+        **found,
+        "grid_error_m": error.round(4).tolist(),
+        "within_one_step": bool(np.all(np.abs(error) <= step)),
+        "mae_before": before,
+        "mae_after": after,
+        "mission": mission,
+        "driving_s": curve.times_s[-1] if curve.times_s else 0.0,
+    }
+    (out / f"{name}-alignment.json").write_text(json.dumps(report, indent=1))
+    (out / f"{name}-alignment.png").write_bytes(surface_png(result, base))
+    if args.json:
+        json.dump(report, sys.stdout, indent=1)
+        print()
+        return 0
+    e, n = found["best_offset_m"]
+    print(f"alignment on {name}: imposed east {shift[0]:+.2f} m, north {shift[1]:+.2f} m")
+    print(
+        f"  found east {e:+.2f} m, north {n:+.2f} m (grid error {error.tolist()} m, step {step} m)"
+    )
+    print(f"  gain over zero shift {found['gain_nats']:.1f} nats, {found['n_examples']} examples")
+    print(f"  log-scale MAE on unsensed cells: {before:.3f} before, {after:.3f} after applying")
+    print(f"results: {out}/{name}-alignment.json, .png")
     return 0
 
 
@@ -261,3 +327,17 @@ def add_experiment_commands(
     p.add_argument("--min-distance", type=float, default=150.0, help="course length ≥ (m)")
     p.add_argument("--out", default="experiments", help="folder for JSON and plots")
     p.set_defaults(func=_cmd_learning_curve)
+
+    p = experiment.add_parser(
+        "alignment",
+        parents=[common],
+        help="imagery misregistered by a known shift: does the search find it, does it help",
+    )
+    _scene_options(p)
+    p.add_argument("--west", type=float, default=3.85, help="imposed shift west (m)")
+    p.add_argument("--north", type=float, default=4.9, help="imposed shift north (m)")
+    p.add_argument("--minutes", type=float, default=5.0, help="driving time before the search")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--min-distance", type=float, default=150.0, help="course length ≥ (m)")
+    p.add_argument("--out", default="experiments", help="folder for JSON and plots")
+    p.set_defaults(func=_cmd_alignment)

@@ -61,3 +61,17 @@ def test_learning_curve_with_a_hand_trained_baseline_from_another_scene(
     with Image.open(out / "dubai-sample-learning-curve.png") as image:
         assert image.format == "PNG"
     assert "MOLL" in capsys.readouterr().out
+
+
+def test_alignment_experiment_reports_the_search_and_the_mae_change(tmp_path, capsys):
+    out = tmp_path / "out"
+    argv = ["experiment", "alignment", "--data-dir", str(tmp_path / "data"), "--out", str(out)]
+    assert main([*argv, "--minutes", "1", "--min-distance", "100"]) == 0
+    report = json.loads((out / "dubai-sample-alignment.json").read_text())
+    assert report["imposed_offset_m"] == [-3.85, 4.9]
+    assert len(report["best_offset_m"]) == 2 and report["n_examples"] > 1000
+    assert report["mae_before"] > 0 and report["mae_after"] > 0
+    assert isinstance(report["within_one_step"], bool)
+    with Image.open(out / "dubai-sample-alignment.png") as image:
+        assert image.format == "PNG"
+    assert "MAE on unsensed cells" in capsys.readouterr().out

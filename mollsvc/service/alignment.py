@@ -232,3 +232,21 @@ def surface_png(result: AlignmentResult, base: tuple[float, float]) -> bytes:
     fig.savefig(buf, format="png")
     plt.close(fig)
     return buf.getvalue()
+
+
+def align_mission(
+    service: MissionService, mission_id: str, request: AlignmentRequest | None = None
+) -> tuple[AlignmentResult, tuple[float, float]]:
+    """The whole search in this process (the job runs the same parts on workers): the
+    result and the offset it searched around (east, north m)."""
+    request = request or AlignmentRequest()
+    record = service.mission(mission_id)
+    grid = request.grid(service.scenes.open(record.scene).grid.resolution)
+    method = request.resolved_method
+    examples = freeze_examples(service, mission_id)
+    parts = [
+        part_statistics(service, mission_id, examples, grid, method, part)
+        for part in plan_parts(len(examples["y"]), grid, method)
+    ]
+    result = finish_alignment(service, mission_id, grid, method, parts)
+    return result, (record.offset_x, record.offset_y)

@@ -41,6 +41,7 @@ class Curve:
     times_s: list[float] = field(default_factory=list)
     moll_mae: list[float] = field(default_factory=list)
     unsensed_cells: list[int] = field(default_factory=list)
+    sensed: NDArray[np.bool_] | None = field(default=None, repr=False)
 
 
 def scene_features(service: MissionService, scene: str, featureset_id: str) -> NDArray:
@@ -161,6 +162,7 @@ def moll_curve(
             on_tick=on_tick,
         )
         offset[0] += result.time_s
+    curve.sensed = sensed
     return curve, mission
 
 

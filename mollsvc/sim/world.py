@@ -159,3 +159,26 @@ def sample_world(grid: GridSpec) -> World:
     if classes.shape != grid.shape:
         raise ValueError(f"the mask is {classes.shape}, the scene grid {grid.shape}")
     return world_from_classes(grid, classes, names)
+
+
+def misregistered(world: World, offset_m: tuple[float, float]) -> World:
+    """The world as the vehicle meets it when the imagery is offset by `offset_m` (east,
+    north metres) from the vehicle's positions: vehicle-frame cell c holds what the imagery
+    shows at c + shift (`shift_cells`); cells whose source is off the scene repeat the edge."""
+    from mollsvc.service.missions import shift_cells
+
+    d_row, d_col = shift_cells(*offset_m, world.grid.resolution)
+    pad = max(abs(d_row), abs(d_col))
+    rows, cols = world.grid.shape
+
+    def shifted(a: NDArray) -> NDArray:
+        p = np.pad(a, pad, mode="edge")
+        return p[pad + d_row : pad + d_row + rows, pad + d_col : pad + d_col + cols].copy()
+
+    return World(
+        world.grid,
+        shifted(world.cost),
+        shifted(world.classes),
+        world.class_names,
+        world.class_costs,
+    )
