@@ -9,8 +9,9 @@ Examples: every cell within 12 m of a polyline over the roads and buildings (one
 label = ln of the class cost (bench_ingest's table) of the imagery cell under a true offset of
 3.85 m west, 4.9 m north (shift_cells: 14 rows up, 11 columns left), with log-normal noise.
 
-Ours: `search_alignment` with each method; features read per chunk through the paging cache
-(`RasterReader.read_values`, as the service would), quantum 1/127.
+Ours: `search_alignment` with each method ("runs", the default, "fft", "gather"); features
+read per chunk through the paging cache (`RasterReader.read_values`, as the service would),
+quantum 1/127.
 Reference: a refit per shift, one shift at a time: gather the shifted features, learn them
 into `SufficientStats`, `log_evidence`. Gathered two ways: through the service's path
 (`RasterReader.gather` + float64, what `MissionService.cell_features` does), and by numpy
@@ -46,6 +47,7 @@ from bench_ingest import NOISE_SIGMA, class_costs
 from common import SHARED_DATA, print_table
 
 from mollsvc.alignment import (
+    DEFAULT_METHOD,
     METHODS,
     AlignmentOffset,
     AlignmentResult,
@@ -74,7 +76,7 @@ SWATH_M = 12.0
 # (row, col) of the polyline: along the coast road, past the buildings, down the curve
 PATH_ROW_COL = [(280, 60), (470, 300), (620, 560), (760, 740), (930, 780)]
 HYPER = Hyperparameters()
-REPEATS = {"fft": 5, "gather": 2}  # ours: best of
+REPEATS = {"runs": 7, "fft": 5, "gather": 2}  # ours: best of
 
 
 def make_scene(data_dir: Path) -> RasterReader:
@@ -171,7 +173,7 @@ def main() -> None:
 
         with threadpool_limits(THREADS), scipy.fft.set_workers(THREADS):
             results = {m: search(m) for m in METHODS}
-            unshifted = search("fft", labels(rows, cols, (0.0, 0.0)))
+            unshifted = search(DEFAULT_METHOD, labels(rows, cols, (0.0, 0.0)))
             times = {
                 m: min(timeit.repeat(lambda m=m: search(m), number=1, repeat=REPEATS[m]))
                 for m in METHODS
@@ -203,9 +205,10 @@ def main() -> None:
             notes.append(
                 f"{m} vs refit ({name}): same argmax {same}, max |Δ log evidence| {diff:.1e} nats"
             )
-    res = results["fft"]
+    res = results[DEFAULT_METHOD]
     notes.append(
-        f"imposed offset {TRUE_OFFSET} m (E, N): found {_fmt(res.best_on_grid)} on the grid, "
+        f"{DEFAULT_METHOD} (the default): imposed offset {TRUE_OFFSET} m (E, N): found "
+        f"{_fmt(res.best_on_grid)} on the grid, "
         f"{_fmt(res.best)} refined; gain over zero shift {res.gain_nats:.0f} nats; "
         f"{res.n_examples:,} examples, {res.n_dropped} dropped"
     )

@@ -24,7 +24,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-import scipy.fft
 from missions_helpers import feature_raster
 from PIL import Image
 from rasterio.crs import CRS
@@ -290,8 +289,7 @@ def test_long_runs_columns_stacked_duplicates_and_lone_examples_equal_a_refit(
     scene, features, method
 ):
     """Runs longer than a chunk (cut into pieces), a column (runs of one cell), a block
-    with three examples on every cell, and a lone example; with one FFT worker and with two
-    ("runs" then computes G in a thread beside the FFTs)."""
+    with three examples on every cell, and a lone example."""
     grid = ShiftGrid.from_metres(scene.grid.resolution, 2.0)
     line = (np.full(160, 300), np.arange(400, 560))
     column = (np.arange(250, 330), np.full(80, 600))
@@ -299,26 +297,21 @@ def test_long_runs_columns_stacked_duplicates_and_lone_examples_equal_a_refit(
     lone = (np.array([420]), np.array([700]))
     rows, cols = (np.concatenate(a) for a in zip(line, column, block, lone, strict=True))
     y = np.random.default_rng(6).normal(4.0, 1.5, len(rows))
+    stats = shift_statistics(
+        window_reader(scene),
+        rows,
+        cols,
+        y,
+        grid,
+        method=method,
+        quantum=FEATURE_SCALE,
+        chunk_cells=30,
+    )
     evidence, G, b, kept = refit_per_shift(features, rows, cols, y, grid)
-    assert kept.all()
-    for workers in (1, 2):
-        with scipy.fft.set_workers(workers):
-            stats = shift_statistics(
-                window_reader(scene),
-                rows,
-                cols,
-                y,
-                grid,
-                method=method,
-                quantum=FEATURE_SCALE,
-                chunk_cells=30,
-            )
-        assert stats.n == len(y)
-        np.testing.assert_allclose(stats.G, G, rtol=1e-12, atol=1e-9)
-        np.testing.assert_allclose(stats.b, b, rtol=1e-12, atol=1e-9)
-        np.testing.assert_allclose(
-            stats.log_evidence(ALPHA, NOISE_VAR), evidence, rtol=0, atol=1e-8
-        )
+    assert kept.all() and stats.n == len(y)
+    np.testing.assert_allclose(stats.G, G, rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(stats.b, b, rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(stats.log_evidence(ALPHA, NOISE_VAR), evidence, rtol=0, atol=1e-8)
 
 
 @pytest.mark.parametrize("total", [133_000, 140_000])

@@ -254,7 +254,7 @@ def add_job_commands(commands: argparse._SubParsersAction, common: argparse.Argu
     p.add_argument("mission")
     p.add_argument("--extent", type=float, default=6.3, help="search ±extent m (default 6.3)")
     p.add_argument("--step", type=float, help="step in m (default: one feature cell)")
-    p.add_argument("--method", choices=["auto", "fft", "gather"], default="auto")
+    p.add_argument("--method", choices=["auto", "runs", "fft", "gather"], default="auto")
     p.add_argument(
         "--apply", action="store_true", help="then set the offset and relearn the mission"
     )

@@ -28,7 +28,7 @@ class AlignmentIn(BaseModel):
 
     extent_m: float = Field(6.3, gt=0, le=100)
     step_m: float | None = Field(None, gt=0, le=50)
-    method: Literal["auto", "gather", "fft"] = "auto"
+    method: Literal["auto", "runs", "fft", "gather"] = "auto"
 
 
 class OffsetIn(BaseModel):

@@ -1,4 +1,5 @@
-"""Kernels of the all-shifts evidence search: chunking, validity, gather + Gram, FFT correlation.
+"""Kernels of the all-shifts evidence search: chunking, validity, gather + Gram, FFT
+correlation, run prefix sums.
 
 Frames: examples sit at scene cells (rows, cols). A chunk is a set of examples with bounding
 box (row0, col0, height, width) in scene cells; its *window* is that box grown by the shift
@@ -15,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.fft
+from numba import njit
 from numpy.typing import NDArray
 
 WORK_ELEMENTS = 1 << 22
@@ -23,6 +25,10 @@ feature-product maps transformed at once."""
 
 SPLIT_GAIN = 0.05
 """A chunk is split when that shrinks its window area by at least this fraction."""
+
+INT32_LIMIT = 2.0**31
+""""runs" sums a chunk in int32 when every Gram entry it can reach, Σ counts · q_max², is below
+this."""
 
 QUANTUM_TOLERANCE = 1e-3
 """Largest |value / quantum - round(value / quantum)| accepted as a quantised feature."""
@@ -44,21 +50,29 @@ def _window_area(span_a: NDArray, span_b: NDArray, margin: int) -> NDArray:
     return (span_a + 2 * margin) * (span_b + 2 * margin)
 
 
-def _best_cut(a: NDArray, b: NDArray, margin: int) -> tuple[float, NDArray, NDArray] | None:
-    """The cut across axis `a` (between distinct values) that minimises the summed window
-    area of both sides: (area, left positions, right positions), or None if a is constant."""
-    order = np.argsort(a, kind="stable")
-    a_s, b_s = a[order], b[order]
-    cuts = np.flatnonzero(a_s[1:] != a_s[:-1]) + 1
+def _best_cut(
+    a_lo: NDArray, a_hi: NDArray, b_lo: NDArray, b_hi: NDArray, margin: int
+) -> tuple[float, NDArray, NDArray] | None:
+    """The cut of items (extents [a_lo, a_hi] along axis a, [b_lo, b_hi] along b) into those
+    starting before and from some a_lo, that minimises the summed window area of both sides:
+    (area, left positions, right positions), or None if every item starts at the same a."""
+    order = np.argsort(a_lo, kind="stable")
+    a_start, a_end = a_lo[order], a_hi[order]
+    lo, hi = b_lo[order], b_hi[order]
+    cuts = np.flatnonzero(a_start[1:] != a_start[:-1]) + 1
     if not len(cuts):
         return None
-    lo_left, hi_left = np.minimum.accumulate(b_s), np.maximum.accumulate(b_s)
-    lo_right = np.minimum.accumulate(b_s[::-1])[::-1]
-    hi_right = np.maximum.accumulate(b_s[::-1])[::-1]
+    end_left = np.maximum.accumulate(a_end)
+    end_right = np.maximum.accumulate(a_end[::-1])[::-1]
+    lo_left, hi_left = np.minimum.accumulate(lo), np.maximum.accumulate(hi)
+    lo_right = np.minimum.accumulate(lo[::-1])[::-1]
+    hi_right = np.maximum.accumulate(hi[::-1])[::-1]
     left = _window_area(
-        a_s[cuts - 1] - a_s[0] + 1, hi_left[cuts - 1] - lo_left[cuts - 1] + 1, margin
+        end_left[cuts - 1] - a_start[0] + 1, hi_left[cuts - 1] - lo_left[cuts - 1] + 1, margin
     )
-    right = _window_area(a_s[-1] - a_s[cuts] + 1, hi_right[cuts] - lo_right[cuts] + 1, margin)
+    right = _window_area(
+        end_right[cuts] - a_start[cuts] + 1, hi_right[cuts] - lo_right[cuts] + 1, margin
+    )
     best = int(np.argmin(left + right))
     cut = cuts[best]
     return float(left[best] + right[best]), order[:cut], order[cut:]
@@ -69,27 +83,51 @@ def split_chunks(
 ) -> list[Chunk]:
     """Partition examples (rows, cols) (m,) into chunks with small windows.
 
-    A chunk is cut in two (across rows or columns, wherever the summed window area of the two
-    halves is least) while that saves at least SPLIT_GAIN of its window area, or while its
-    bounding box is longer than `max_side` cells. Along a path this follows the path, so the
-    windows hold little imagery that no example can reach.
+    Examples are first grouped into runs: examples on consecutive cells of one row (a cell
+    may hold several), cut into pieces at most `max_side` cells long. A chunk holds whole
+    runs; it is cut in two (across rows or columns, wherever the summed window area of the
+    two halves is least) while that saves at least SPLIT_GAIN of its window area, or while
+    its bounding box is longer than `max_side` cells. Along a path this follows the path, so
+    the windows hold little imagery that no example can reach, and no run is split ("runs"
+    costs per run).
     """
-    out: list[Chunk] = []
-    stack = [np.arange(len(rows))]
+    col0 = cols.min()
+    order = np.argsort((rows - rows.min()) * (cols.max() - col0 + 1) + (cols - col0), kind="stable")
+    r, c = rows[order], cols[order]
+    starts = np.ones(len(r), bool)
+    starts[1:] = (r[1:] != r[:-1]) | (c[1:] - c[:-1] > 1)
+    run_col0 = c[starts][np.cumsum(starts) - 1]
+    piece = (c - run_col0) // max_side
+    starts[1:] |= piece[1:] != piece[:-1]
+    run_of = np.cumsum(starts) - 1
+    first = np.flatnonzero(starts)
+    last = np.append(first[1:], len(r)) - 1
+    run_row, run_lo, run_hi = r[first], c[first], c[last]
+    chunk_of_run = np.empty(len(first), np.int64)
+    boxes: list[tuple[int, int, int, int]] = []
+    stack = [np.arange(len(first))]
     while stack:
         idx = stack.pop()
-        r, c = rows[idx], cols[idx]
-        r0, c0 = int(r.min()), int(c.min())
-        h, w = int(r.max()) - r0 + 1, int(c.max()) - c0 + 1
+        rr, lo, hi = run_row[idx], run_lo[idx], run_hi[idx]
+        r0, c0 = int(rr.min()), int(lo.min())
+        h, w = int(rr.max()) - r0 + 1, int(hi.max()) - c0 + 1
         area = float(_window_area(np.array(h), np.array(w), margin))
-        cuts = [cut for cut in (_best_cut(r, c, margin), _best_cut(c, r, margin)) if cut]
+        cuts = [
+            cut
+            for cut in (_best_cut(rr, rr, lo, hi, margin), _best_cut(lo, hi, rr, rr, margin))
+            if cut
+        ]
         if cuts:
             total, left, right = min(cuts, key=lambda cut: cut[0])
             if total < (1.0 - SPLIT_GAIN) * area or max(h, w) > max_side:
                 stack += [idx[left], idx[right]]
                 continue
-        out.append(Chunk(idx, r0, c0, h, w))
-    return out
+        chunk_of_run[idx] = len(boxes)
+        boxes.append((r0, c0, h, w))
+    chunk_of = chunk_of_run[run_of]
+    by_chunk = np.argsort(chunk_of, kind="stable")
+    bounds = np.searchsorted(chunk_of[by_chunk], np.arange(len(boxes) + 1))
+    return [Chunk(order[by_chunk[bounds[i] : bounds[i + 1]]], *box) for i, box in enumerate(boxes)]
 
 
 def window_arrays(
@@ -102,13 +140,16 @@ def window_arrays(
     multiples of it.
     """
     data = np.array(np.ma.getdata(window), dtype=np.float64)
-    bad = np.ma.getmaskarray(window) | ~np.isfinite(data)
-    valid = ~bad.any(axis=0)
-    data[:, ~valid] = 0.0
+    valid = np.isfinite(data).all(axis=0)
+    mask = np.ma.getmask(window)
+    if mask is not np.ma.nomask:
+        valid &= ~mask.any(axis=0)
+    np.copyto(data, 0.0, where=~valid)
     if quantum is not None:
         data /= quantum
         q = np.rint(data)
-        err = float(np.abs(data - q).max(initial=0.0))
+        data -= q
+        err = max(float(data.max(initial=0.0)), -float(data.min(initial=0.0)))
         if err > QUANTUM_TOLERANCE:
             raise ValueError(
                 f"features are not multiples of quantum {quantum} (off by {err:.3g} steps); "
@@ -188,6 +229,36 @@ def _pair_blocks(k: int, size: int) -> list[list[tuple[int, int, int]]]:
     return blocks
 
 
+def _fft_window(data: NDArray[np.float64]) -> tuple[NDArray[np.float64], tuple[int, int]]:
+    """data (k, rows, cols) zero-padded to a fast rfft2 size, once, so the transforms never
+    copy to pad; and that size (fh, fw)."""
+    k, rows, cols = data.shape
+    shape = (scipy.fft.next_fast_len(rows, real=True), scipy.fft.next_fast_len(cols, real=True))
+    padded = np.zeros((k, *shape))
+    padded[:, :rows, :cols] = data
+    return padded, shape
+
+
+def _feature_sums(
+    padded: NDArray[np.float64],
+    shape: tuple[int, int],
+    sums: NDArray[np.float64],
+    lag_rows: NDArray[np.int64],
+    lag_cols: NDArray[np.int64],
+) -> NDArray[np.float64]:
+    """b (nr, nc, k): b_j(t) = Σ_p sums(p) x_j(p + t), by rfft2 of the padded window."""
+    k = padded.shape[0]
+    sum_spec = np.conj(scipy.fft.rfft2(sums, shape))
+    group = max(1, WORK_ELEMENTS // (shape[0] * shape[1]))
+    b = np.empty((len(lag_rows), len(lag_cols), k))
+    for start in range(0, k, group):
+        j = slice(start, min(start + group, k))
+        spec = scipy.fft.rfft2(padded[j])
+        spec *= sum_spec
+        b[..., j] = np.moveaxis(_lags(spec, shape, lag_rows, lag_cols), 0, -1)
+    return b
+
+
 def fft_stats(
     data: NDArray[np.float64],
     counts: NDArray[np.float64],
@@ -204,21 +275,12 @@ def fft_stats(
     cross-correlation evaluated by rfft2 at the window size (no wrap-around reaches lags
     <= 2M). `exact`: data are integers, so G is rounded to the integers it must be.
     """
-    k, rows, cols = data.shape
-    shape = (scipy.fft.next_fast_len(rows, real=True), scipy.fft.next_fast_len(cols, real=True))
+    k = data.shape[0]
+    padded, shape = _fft_window(data)
+    b = _feature_sums(padded, shape, sums, lag_rows, lag_cols)
     count_spec = np.conj(scipy.fft.rfft2(counts, shape))
-    sum_spec = np.conj(scipy.fft.rfft2(sums, shape))
-    # zero-padded once, so the transforms below never copy to pad
-    padded = np.zeros((k, *shape))
-    padded[:, :rows, :cols] = data
     group = max(1, WORK_ELEMENTS // (shape[0] * shape[1]))
     G = np.empty((len(lag_rows), len(lag_cols), k, k))
-    b = np.empty((len(lag_rows), len(lag_cols), k))
-    for start in range(0, k, group):
-        j = np.arange(start, min(start + group, k))
-        spec = scipy.fft.rfft2(padded[j])
-        spec *= sum_spec
-        b[..., j] = np.moveaxis(_lags(spec, shape, lag_rows, lag_cols), 0, -1)
     products = np.empty((min(group, k * (k + 1) // 2), *shape))
     for segments in _pair_blocks(k, group):
         j = np.concatenate([np.full(stop - start, row) for row, start, stop in segments])
@@ -236,3 +298,145 @@ def fft_stats(
         G[..., j, i] = corr
         G[..., i, j] = corr
     return G, b
+
+
+def row_steps(
+    counts: NDArray[np.int64],
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+    """The runs of a count map (h, w) as its steps along each row: D(r, c) = W(r, c) -
+    W(r, c - 1) for c in 0..w, with W = 0 outside the box.
+
+    Returns row_start (h + 1,): the steps of row r are [row_start[r], row_start[r + 1]);
+    their columns (E,) ascending within a row and weights (E,) (a run of unit counts over
+    [c0, c1) is +1 at c0 and -1 at c1). Each row's weights sum to 0.
+    """
+    height, width = counts.shape
+    padded = np.zeros((height, width + 2), np.int64)
+    padded[:, 1:-1] = counts
+    steps = np.diff(padded, axis=1)
+    step_rows, step_cols = np.nonzero(steps)
+    row_start = np.searchsorted(step_rows, np.arange(height + 1))
+    return row_start, step_cols.astype(np.int64), steps[step_rows, step_cols]
+
+
+@njit(cache=True, nogil=True)
+def _row_prefix(data, row, lo, hi, out, q):
+    """out[p - lo, d·k + j] = Σ_{lo <= c < p} x_j(c) x_{(j+d) mod k}(c) for p in lo..hi and
+    d in 0..k//2, along window row `row` of data (k, rows, cols); q (2k,): scratch of out's
+    dtype."""
+    k = data.shape[0]
+    out[0, :] = 0
+    for c in range(lo, hi):
+        for j in range(k):
+            q[j] = q[j + k] = data[j, row, c]
+        before, after = out[c - lo], out[c - lo + 1]
+        q_j = q[:k]
+        # one k-long product per wrapped diagonal d, a whole vector loop (by rows of the
+        # triangle it would be k loops of k - j); slices, so the loop index is a plain range
+        # counter and numba emits no negative-index wrap
+        for d in range(k // 2 + 1):
+            src, dst, q_l = before[d * k : d * k + k], after[d * k : d * k + k], q[d : d + k]
+            for i in range(k):
+                dst[i] = src[i] + q_j[i] * q_l[i]
+
+
+@njit(cache=True, nogil=True)
+def _runs_gram(data, G, row_start, step_cols, step_weights, lag_rows, lag_col0, col_step):
+    """Add to G (nr, nc, (k//2 + 1)·k) the feature products laid out by `_row_prefix`, in
+    G's dtype, at lags (lag_rows[a], lag_col0 + b·col_step).
+
+    data (k, rows, cols) window; the steps of the count map (`row_steps`). For each window
+    row, the prefix sums of the feature products along it over the columns that the steps
+    reaching it need; then for each shift row a and each step (r, c, w) of box row r = row -
+    lag_rows[a], G[a, b] -= w · prefix(c + lag_col0 + b·col_step)."""
+    k, rows, cols = data.shape
+    n_cols, n_products = G.shape[1], G.shape[2]
+    height = len(row_start) - 1
+    lag_last = lag_col0 + (n_cols - 1) * col_step
+    prefix = np.empty((cols + 1, n_products), G.dtype)
+    q = np.empty(2 * k, G.dtype)
+    for row in range(rows):
+        lo, hi = cols + 1, -1
+        for a in range(len(lag_rows)):
+            r = row - lag_rows[a]
+            if 0 <= r < height and row_start[r + 1] > row_start[r]:
+                lo = min(lo, step_cols[row_start[r]])
+                hi = max(hi, step_cols[row_start[r + 1] - 1])
+        if hi < 0:
+            continue
+        _row_prefix(data, row, lo + lag_col0, hi + lag_last, prefix, q)
+        for a in range(len(lag_rows)):
+            r = row - lag_rows[a]
+            if r < 0 or r >= height:
+                continue
+            G_a = G[a]
+            end = row_start[r + 1]
+            # two steps at a time: one pass over G_a per pair
+            for e in range(row_start[r], end, 2):
+                f = min(e + 1, end - 1)
+                w0, w1 = step_weights[e], step_weights[f] if f > e else 0
+                p0, p1 = step_cols[e] - lo, step_cols[f] - lo
+                for b in range(n_cols):
+                    s0, s1 = prefix[p0 + b * col_step], prefix[p1 + b * col_step]
+                    dst = G_a[b]
+                    for t in range(n_products):
+                        dst[t] -= w0 * s0[t] + w1 * s1[t]
+
+
+def _runs_gram_matrix(
+    data: NDArray[np.float64],
+    counts: NDArray[np.int64],
+    lag_rows: NDArray[np.int64],
+    lag_cols: NDArray[np.int64],
+    exact: bool,
+) -> NDArray[np.float64]:
+    """G (nr, nc, k, k) float64 of `runs_stats`."""
+    k = data.shape[0]
+    q_max = max(float(data.max(initial=0.0)), -float(data.min(initial=0.0)))
+    fits = exact and float(counts.sum()) * q_max * q_max < INT32_LIMIT
+    n_products = (k // 2 + 1) * k
+    G = np.zeros((len(lag_rows), len(lag_cols), n_products), np.int32 if fits else np.float64)
+    row_start, step_cols, weights = row_steps(counts)
+    col_step = int(lag_cols[1] - lag_cols[0]) if len(lag_cols) > 1 else 1
+    _runs_gram(
+        data,
+        G,
+        row_start,
+        step_cols,
+        weights.astype(G.dtype),
+        lag_rows.astype(np.int64),
+        int(lag_cols[0]),
+        col_step,
+    )
+    # product d·k + j is x_j x_l, l = (j + d) mod k (d = k/2 holds each pair twice)
+    d, j = np.divmod(np.arange(n_products), k)
+    at = np.empty((k, k), np.int64)
+    at[j, (j + d) % k] = at[(j + d) % k, j] = np.arange(n_products)
+    return np.take(G.astype(np.float64), at.ravel(), axis=-1).reshape(*G.shape[:2], k, k)
+
+
+def runs_stats(
+    data: NDArray[np.float64],
+    counts: NDArray[np.int64],
+    sums: NDArray[np.float64],
+    lag_rows: NDArray[np.int64],
+    lag_cols: NDArray[np.int64],
+    exact: bool,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """G (nr, nc, k, k) and b (nr, nc, k) like `fft_stats`, G from the runs of the examples.
+
+    counts (h, w) int: examples per box cell. Along a row, Σ_c W(c) F(c + Δcol) for the
+    feature products F = x_j x_l telescopes to -Σ_steps w · P(c + Δcol), P the row's prefix
+    sums of F, so G costs (steps × shifts × k(k+1)/2) adds whatever the runs' length; lag_cols
+    must be evenly spaced. b (k maps, y varying per example) is by FFT as in `fft_stats`.
+    `exact`: data are integers; the sums are then in int32 when the chunk's Σ counts · q_max²
+    is below INT32_LIMIT (numba computes in int64 and stores the low 32 bits, so every
+    stored sum is the true one modulo 2³², and the true sums fit), else in float64 (exact
+    below 2⁵³).
+    """
+    col_step = int(lag_cols[1] - lag_cols[0]) if len(lag_cols) > 1 else 1
+    if not np.array_equal(lag_cols, lag_cols[0] + col_step * np.arange(len(lag_cols))):
+        raise ValueError("runs_stats needs evenly spaced column lags")
+    padded, shape = _fft_window(data)
+    b = _feature_sums(padded, shape, sums, lag_rows, lag_cols)
+    return _runs_gram_matrix(data, counts, lag_rows, lag_cols, exact), b

@@ -20,33 +20,46 @@ The statistics. Examples are cells with unit weight; any example whose shifted f
 have no data at some shift of the grid is dropped for all shifts (evidences are comparable
 only over one example set), and counted. Then n and yy are the same for every shift, and
 G_s = Σ_i x(c_i + s) x(c_i + s)ᵀ, b_s = Σ_i y_i x(c_i + s) are computed for all shifts by
-one of two methods, per spatial chunk of examples (so a long path never needs its whole
-bounding box in memory):
+one of three methods, per spatial chunk of examples (so a long path never needs its whole
+bounding box in memory; a chunk holds whole runs, below):
 
+- "runs": per chunk, the examples' runs (consecutive cells of a row). Over a run [c0, c1)
+  of a row, Σ_c F(c + s) of a feature product F = x_j x_l at shift s is P(c1 + Δcol) -
+  P(c0 + Δcol) on the shifted row, P the row's prefix sums of F, so G costs
+  (steps × shifts × k(k+1)/2) adds, two steps per run whatever its length; b (y differs per
+  example) is the k feature maps' FFT correlation with the Σy map, as in "fft".
 - "fft": per chunk, cross-correlate the example-count map with every feature-product map
   x_j x_l and the Σy map with every feature map (rfft2 at the window size, inverse only at
   the wanted lags). Cost grows with the window area and k², not with the number of shifts.
 - "gather": per block of shifts, gather X_s and form X_sᵀX_s, X_sᵀy by batched matmul.
   Cost grows with (shifts × examples × k²); suits a small block of shifts on one worker.
 
-With `quantum` (the feature stack stores value = q · quantum, q an int8; pass 1/127) both work
-on the integers q, so G is exact (products of integers summed in float64; the FFT's
-correlations are rounded to the integers they are) and is scaled by quantum² at the end.
+With `quantum` (the feature stack stores value = q · quantum, q an int8; pass 1/127) all
+three work on the integers q, so G is exact ("runs" sums them in int32 while a chunk's
+Σ n · q_max² < 2³¹, else in float64; "fft" rounds its correlations to the integers they are;
+"gather" sums integer products in float64) and is scaled by quantum² at the end.
 
 Measured (benchmarks/bench_alignment.py: real Dubai features, k = 20, 37×37 shifts, 75,334
-examples in a 24 m swath, 2 shared cores, three runs): "fft" 0.57–0.60 s, "gather" 5.9–6.6 s;
-a refit per shift (gather, `SufficientStats.learn`, `log_evidence`) 25–28 s through
-`RasterReader.gather`, 13–18 s with the stack in memory — "fft" is 43–46× and 22–30× faster
-and is the default; "gather" only 2–11×. "fft" spends its time in 230 forward and (pruned)
-inverse rfft2 per chunk over windows ~3× the examples' area (a swath is narrow against the
-±M margin); "gather" in the S·m·k gather and the S·m·k² products.
+examples in a 24 m swath, 2 shared cores, three runs): "runs" 0.13–0.14 s, "fft" 0.55–0.62 s,
+"gather" 5.2–5.4 s; a refit per shift (gather, `SufficientStats.learn`, `log_evidence`)
+23 s through `RasterReader.gather` (35 s in a busier run), 10.5–12 s with the stack in
+memory — "runs" is 161–248× and 75–87× faster and is the default, "fft" 41–56× and 18–20×,
+"gather" 2–6×. "runs" spends ~50 ms in G (37 M row prefix products, then 220 adds for each
+of 1,442 steps × 1,369 shifts) and ~45 ms in b's 21 rfft2 per chunk, the rest in reading and
+checking windows; "fft" in 230 forward and (pruned) inverse rfft2 per chunk over windows ~3×
+the examples' area (a swath is narrow against the ±M margin); "gather" in the S·m·k gather
+and the S·m·k² products.
 
 Splitting the work over processes: statistics are additive over disjoint example sets and
 can be concatenated over disjoint blocks of shifts (`combine_shift_stats`). Validity is
 decided per example over the whole grid, so either split keeps the example set consistent.
-With "fft" split the examples (each part costs its windows' area); with "gather" split the
-shifts (`shift_indices`). Threads: the FFTs follow `scipy.fft.set_workers` (default 1), the
-matmuls BLAS (threadpoolctl); the caller sets both.
+With "runs" and "fft" split the examples (each part costs its windows; slices of examples
+sorted by cell are bands of rows, each cutting at most one run); with "gather" split the
+shifts (`shift_indices`; "runs" and "fft" compute only the grid rows of the shifts asked for, but a
+part still reads, transforms and prefix-sums its whole windows). Threads: the FFTs follow
+`scipy.fft.set_workers` (default 1), the matmuls BLAS (threadpoolctl); the caller sets both.
+The "runs" kernel is single-threaded (in a thread beside the FFTs, each ran ~1.8× slower on
+the 2 shared cores: no gain).
 """
 
 from __future__ import annotations
@@ -61,6 +74,7 @@ from numpy.typing import ArrayLike, NDArray
 from mollsvc.alignment.kernels import (
     fft_stats,
     gather_stats,
+    runs_stats,
     split_chunks,
     valid_at_every_shift,
     window_arrays,
@@ -73,8 +87,8 @@ of that window of the scene grid (masked where no data, including outside the sc
 
 Progress = Callable[[float, str], None]
 
-METHODS = ("fft", "gather")
-DEFAULT_METHOD = "fft"
+METHODS = ("runs", "fft", "gather")
+DEFAULT_METHOD = "runs"
 DEFAULT_EXTENT_M = 6.3
 DEFAULT_CHUNK_CELLS = 256
 """Longest side (cells) of a chunk's bounding box: with the margin, bounds a window's size."""
@@ -318,7 +332,7 @@ def shift_statistics(
     """Statistics of examples (rows, cols, y) (m,) under shifts `shift_indices` of `grid`.
 
     rows, cols: scene cells of the examples (vehicle frame); y: their labels (ln cost), unit
-    weight each. read_window: the only I/O, called once per chunk. method: "fft" or "gather";
+    weight each. read_window: the only I/O, called once per chunk. method: one of METHODS;
     quantum: features are multiples of it (exact integer arithmetic), or None; shift_block:
     shifts gathered at once by "gather" (default: by memory); chunk_cells: longest side of a
     chunk's bounding box; progress(fraction, message) after each chunk.
@@ -350,7 +364,11 @@ def shift_statistics(
         parts = _chunk_stats(
             data, local_r[keep], local_c[keep], y_kept, grid, idx, method, quantum, shift_block
         )
-        acc = parts if not acc else [a + p for a, p in zip(acc, parts, strict=True)]
+        if acc:
+            for total, part in zip(acc, parts, strict=True):
+                total += part
+        else:
+            acc = parts
         yy += float(y_kept @ y_kept)
         n += len(y_kept)
         done += len(chunk.index)
@@ -379,20 +397,29 @@ def _chunk_stats(
     margin = grid.margin
     if not len(y):
         return [np.zeros((len(idx), k, k)), np.zeros((len(idx), k))]
-    d_row, d_col = grid.cells(idx)
     if method == "gather":
+        d_row, d_col = grid.cells(idx)
         base = (local_r + margin) * width + local_c + margin
         G, b = gather_stats(data, base, d_row * width + d_col, y, shift_block)
         return [G, b]
     box = (height - 2 * margin, width - 2 * margin)
-    counts = np.zeros(box)
-    sums = np.zeros(box)
-    np.add.at(counts, (local_r, local_c), 1.0)
-    np.add.at(sums, (local_r, local_c), y)
-    lags = margin + grid.offsets
-    G, b = fft_stats(data, counts, sums, lags, lags, exact=quantum is not None)
-    G = G.reshape(grid.size, k, k)[idx]
-    return [G, b.reshape(grid.size, k)[idx]]
+    at = local_r * box[1] + local_c
+    counts = np.bincount(at, minlength=box[0] * box[1]).reshape(box)
+    sums = np.bincount(at, weights=y, minlength=box[0] * box[1]).reshape(box)
+    # only the grid rows (Δrow) of the wanted shifts, every column (Δcol)
+    grid_row, grid_col = np.divmod(idx, grid.shape[1])
+    wanted = np.unique(grid_row)
+    lag_rows, lag_cols = margin + grid.offsets[wanted], margin + grid.offsets
+    if method == "runs":
+        G, b = runs_stats(data, counts, sums, lag_rows, lag_cols, exact=quantum is not None)
+    else:
+        G, b = fft_stats(
+            data, counts.astype(np.float64), sums, lag_rows, lag_cols, exact=quantum is not None
+        )
+    if len(idx) == G.shape[0] * G.shape[1]:  # whole grid rows: G is already in index order
+        return [G.reshape(len(idx), k, k), b.reshape(len(idx), k)]
+    at_row = np.searchsorted(wanted, grid_row)
+    return [G[at_row, grid_col], b[at_row, grid_col]]
 
 
 def refine_peak(surface: NDArray[np.float64], peak: tuple[int, int]) -> tuple[float, float]:

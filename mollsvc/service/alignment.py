@@ -5,10 +5,10 @@ starts; shifts are searched around the mission's current offset, so the result's
 `best_offset_m` is the absolute offset (east, north metres) to apply. Features are the raw
 int8 stack values read through the paging cache (exact: value = q/127, `quantum`).
 
-Splitting: with the "fft" method every part computes all shifts for a slice of the
-examples (cost follows the examples' windows); with "gather" every part computes a block
-of shifts for all examples (cost follows the shifts). Parts combine exactly
-(`combine_shift_stats`).
+Splitting: with the "runs" (default) and "fft" methods every part computes all shifts for
+a slice of the examples (the frozen ledger is in cell order, so a slice is a band of rows;
+cost follows the examples' windows); with "gather" every part computes a block of shifts
+for all examples (cost follows the shifts). Parts combine exactly (`combine_shift_stats`).
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from rasterio.windows import Window
 
 from mollsvc.alignment import (
     DEFAULT_METHOD,
+    METHODS,
     AlignmentResult,
     ShiftGrid,
     ShiftStats,
@@ -35,7 +36,7 @@ from mollsvc.service.features import FEATURE_SCALE, feature_layer_name
 from mollsvc.service.missions import MissionService, shift_cells
 from tiles.encode import encode_geotiff
 
-EXAMPLES_PER_PART = 25_000
+EXAMPLES_PER_PART = 200_000  # ≈0.2 s of "runs" work per part: more would be job overhead
 SHIFTS_PER_PART = 256
 MAX_PARTS = 16
 
@@ -43,7 +44,7 @@ MAX_PARTS = 16
 @dataclass(frozen=True)
 class AlignmentRequest:
     """extent_m: search ±extent_m east and north; step_m: the step (None: one cell);
-    method: "fft", "gather" or "auto" (the measured faster one)."""
+    method: "runs", "fft", "gather" or "auto" (the measured fastest, "runs")."""
 
     extent_m: float = 6.3
     step_m: float | None = None
@@ -57,8 +58,8 @@ class AlignmentRequest:
 
     @property
     def resolved_method(self) -> str:
-        if self.method not in ("auto", "fft", "gather"):
-            raise InvalidParameters("method must be auto, fft or gather")
+        if self.method != "auto" and self.method not in METHODS:
+            raise InvalidParameters(f"method must be auto or one of {', '.join(METHODS)}")
         return DEFAULT_METHOD if self.method == "auto" else self.method
 
 
@@ -72,8 +73,8 @@ def freeze_examples(service: MissionService, mission_id: str) -> dict[str, np.nd
 
 
 def plan_parts(n_examples: int, grid: ShiftGrid, method: str) -> list[dict]:
-    """Part descriptions: slices of the examples (fft) or blocks of shifts (gather)."""
-    if method == "fft":
+    """Part descriptions: slices of the examples (runs, fft) or blocks of shifts (gather)."""
+    if method in ("runs", "fft"):
         n = max(1, min(MAX_PARTS, math.ceil(n_examples / EXAMPLES_PER_PART)))
         edges = np.linspace(0, n_examples, n + 1).astype(int)
         return [{"examples": [int(a), int(b)]} for a, b in itertools.pairwise(edges)]
