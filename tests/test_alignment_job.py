@@ -82,6 +82,7 @@ def test_alignment_recovers_a_known_shift_and_apply_relearns(client, tmp_path):
     assert abs(east - TRUE_OFFSET[0]) <= grid.resolution
     assert abs(north - TRUE_OFFSET[1]) <= grid.resolution
     assert result["gain_nats"] > 0 and result["n_examples"] > 1000
+    assert result["peak_on_border"] is False
     surface = np.array(result["surface"])
     assert surface.shape == tuple(result["grid"]["shape"]) == (25, 25)  # ±6.3 m at 0.5 m
     # the zero shift is the mission as it stands: its evidence is the mission's

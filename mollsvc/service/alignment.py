@@ -172,6 +172,8 @@ def result_json(result: AlignmentResult, base: tuple[float, float]) -> dict:
         "shift_m": [round(e, 4), round(n, 4)],
         "searched_around_m": list(base),
         "gain_nats": result.gain_nats,
+        # a peak on the border of the grid says "search wider", not "found"
+        "peak_on_border": bool(max(map(abs, result.best_cells)) >= grid.margin > 0),
         "n_examples": result.n_examples,
         "n_dropped": result.n_dropped,
         "method": result.method,
