@@ -246,6 +246,7 @@ def test_costmap_export_fans_out_over_two_workers(settings, sample_mission, tmp_
     assert done["state"] == "done", done
     grid = service.scenes.open(service.mission(mission).scene).grid
     assert done["params"]["band_rows"] == 512 and grid.height > 512  # more than one chunk
+    assert done["result"]["model_versions"] == [service.mission(mission).version]
     reference = write_prediction_tif(
         service, mission, Window(0, 0, grid.width, grid.height), tmp_path / "ref.tif"
     )

@@ -169,26 +169,31 @@ def _band(ctx: JobContext, params: dict, chunk: dict) -> Window:
 def _costmap_chunk(ctx: JobContext, params: dict, chunk: dict, progress: Progress) -> bytes:
     part = ctx.files() / "parts" / f"{chunk['row_off']}.npy"
     part.parent.mkdir(exist_ok=True)
+    version = ctx.service.mission(params["mission"]).version
     data = predict_band(ctx.service, params["mission"], _band(ctx, params, chunk))
     tmp = part.with_suffix(".tmp.npy")
     np.save(tmp, data)
     tmp.replace(part)
-    return part.name.encode()
+    return json.dumps({"part": part.name, "model_version": version}).encode()
 
 
 def _costmap_finish(ctx: JobContext, params: dict, payloads: list[bytes], progress: Progress):
     plan = _costmap_plan(ctx, params, progress)
+    done = [json.loads(p) for p in payloads]
     parts = [
-        (_band(ctx, params, chunk), ctx.files() / "parts" / name.decode())
-        for chunk, name in zip(plan, payloads, strict=True)
+        (_band(ctx, params, chunk), ctx.files() / "parts" / d["part"])
+        for chunk, d in zip(plan, done, strict=True)
     ]
+    versions = sorted({d["model_version"] for d in done})
     progress(0.96, "writing the COG")
     out = assemble_costmap(ctx.service, params["mission"], parts, ctx.files() / "costmap.tif")
     shutil.rmtree(ctx.files() / "parts", ignore_errors=True)
     record = ctx.service.mission(params["mission"])
     return {
         "mission": record.id,
-        "model_version": record.version,
+        # each row band is predicted with the model current when it ran: one version
+        # unless the mission learned during the export
+        "model_versions": versions,
         "bands": ["cost", "sigma", "confidence"],
         "bytes": out.stat().st_size,
         "files": {"costmap.tif": "image/tiff; application=geotiff; profile=cloud-optimized"},
