@@ -277,6 +277,93 @@ def _cmd_alignment(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_feature_selection(args: argparse.Namespace) -> int:
+    import time
+
+    from mollsvc.costs import to_log_cost
+    from mollsvc.learning import BayesianLinearModel
+    from mollsvc.sim import learning_curve as lc
+
+    service = MissionService.open(args.data_dir, args.database_url, args.cache_mb << 20)
+    name, world, _ = _scene(args, service)
+    courses = draw_courses(world, 50, seed=args.seed, min_distance_m=args.min_distance)
+    curve, mission = lc.moll_curve(
+        service, name, world, courses, every_s=1e9, max_time_s=args.minutes * 60
+    )
+    record = service.mission(mission)
+    hyper = service.hyper(record)
+    _, kept = service.feature_selection(mission)
+    names = service.feature_names(record)
+    rows = service.missions.all_rows(mission)
+    scene = service.scenes.open(name)
+    X, valid = service.cell_features(
+        scene, record.featureset_id, rows.cells, (record.offset_x, record.offset_y)
+    )
+    X, y = X[valid], rows.y[valid]
+    features = lc.scene_features(service, name, record.featureset_id)
+    truth = to_log_cost(world.cost)
+    unsensed = ~curve.sensed
+    report: dict = {"scene": name, "mission": mission, "examples": len(y), "models": {}}
+    for label, cols in (("full", names), ("ard", kept)):
+        idx = [names.index(c) for c in cols]
+        alpha = hyper.alpha if not isinstance(hyper.alpha, list) else float(np.mean(hyper.alpha))
+        learn_s = float("inf")
+        for _ in range(3):  # best of three: the figure is milliseconds
+            model = BayesianLinearModel(
+                len(idx), alpha=alpha, sigma_l=hyper.sigma_l, sigma_g=hyper.sigma_g
+            )
+            started = time.perf_counter()
+            for lo in range(0, len(y), 2000):  # as the batches of a drive arrive
+                model.stats.learn(X[lo : lo + 2000, idx], y[lo : lo + 2000])
+                model.posterior()
+            learn_s = min(learn_s, time.perf_counter() - started)
+        flat = features.reshape(-1, features.shape[-1])[:, idx]
+        ok = np.isfinite(flat).all(axis=1)
+        mu = np.full(len(flat), np.nan)
+        mu[ok] = model.predict(flat[ok])[0]
+        report["models"][label] = {
+            "features": cols,
+            "k": len(cols),
+            "learn_s": round(learn_s, 4),
+            "mae_unsensed": lc.mae(mu.reshape(truth.shape), truth, unsensed),
+        }
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{name}-feature-selection.json").write_text(json.dumps(report, indent=1))
+    _plot_selection(report, out / f"{name}-feature-selection.png")
+    if args.json:
+        json.dump(report, sys.stdout, indent=1)
+        print()
+        return 0
+    print(f"feature selection on {name}: {len(y)} examples after {args.minutes:g} min of driving")
+    for label, m in report["models"].items():
+        print(
+            f"  {label:<5} k={m['k']:<3} learn {m['learn_s'] * 1000:7.1f} ms  "
+            f"MAE on unsensed cells {m['mae_unsensed']:.3f}"
+        )
+    print(f"  kept: {', '.join(kept)}")
+    print(f"results: {out}/{name}-feature-selection.json, .png")
+    return 0
+
+
+def _plot_selection(report: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 4), dpi=110)
+    for label, m in report["models"].items():
+        ax.scatter(m["learn_s"] * 1000, m["mae_unsensed"], s=60, label=f"{label} (k={m['k']})")
+    ax.set_xlabel("learning time for all examples (ms)")
+    ax.set_ylabel("log-scale MAE on unsensed cells (ln cost)")
+    ax.set_title(f"full features vs ARD subset — {report['scene']}", fontsize=10)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
 def _scene_options(p: argparse.ArgumentParser) -> None:
     scene = p.add_argument_group("labelled scene (default: the bundled sample)")
     scene.add_argument("--image", help="imagery")
@@ -341,3 +428,15 @@ def add_experiment_commands(
     p.add_argument("--min-distance", type=float, default=150.0, help="course length ≥ (m)")
     p.add_argument("--out", default="experiments", help="folder for JSON and plots")
     p.set_defaults(func=_cmd_alignment)
+
+    p = experiment.add_parser(
+        "feature-selection",
+        parents=[common],
+        help="the full feature set vs the ARD-selected subset: MAE, learning time, k",
+    )
+    _scene_options(p)
+    p.add_argument("--minutes", type=float, default=5.0, help="driving time (min)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--min-distance", type=float, default=150.0, help="course length ≥ (m)")
+    p.add_argument("--out", default="experiments", help="folder for JSON and plots")
+    p.set_defaults(func=_cmd_feature_selection)

@@ -75,3 +75,16 @@ def test_alignment_experiment_reports_the_search_and_the_mae_change(tmp_path, ca
     with Image.open(out / "dubai-sample-alignment.png") as image:
         assert image.format == "PNG"
     assert "MAE on unsensed cells" in capsys.readouterr().out
+
+
+def test_feature_selection_experiment_compares_full_and_ard_subset(tmp_path, capsys):
+    out = tmp_path / "out"
+    argv = ["experiment", "feature-selection", "--data-dir", str(tmp_path / "data")]
+    assert main([*argv, "--out", str(out), "--minutes", "0.5", "--min-distance", "100"]) == 0
+    report = json.loads((out / "dubai-sample-feature-selection.json").read_text())
+    full, ard = report["models"]["full"], report["models"]["ard"]
+    assert set(ard["features"]) <= set(full["features"]) and 0 < ard["k"] <= full["k"]
+    assert full["mae_unsensed"] > 0 and ard["mae_unsensed"] > 0
+    with Image.open(out / "dubai-sample-feature-selection.png") as image:
+        assert image.format == "PNG"
+    assert "MAE on unsensed cells" in capsys.readouterr().out
