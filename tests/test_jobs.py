@@ -251,7 +251,7 @@ def test_costmap_export_fans_out_over_two_workers(settings, sample_mission, tmp_
         service, mission, Window(0, 0, grid.width, grid.height), tmp_path / "ref.tif"
     )
     with (
-        rasterio.open(queue.file(record["id"], "costmap.tif")) as got,
+        rasterio.open(queue.file(record["id"], "costmap.tif")[0]) as got,
         rasterio.open(reference) as want,
     ):
         assert got.crs == want.crs and got.transform == want.transform

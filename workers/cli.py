@@ -52,9 +52,12 @@ def _wait(queue: JobQueue, record: dict, label: str) -> dict:
 _BAR = "{desc}: {percentage:3.0f}%|{bar}| {elapsed} {postfix}"
 
 
-def run_job(args: argparse.Namespace, kind: str, params: dict) -> dict:
-    """Submit, wait unless --no-wait, exit non-zero if the job failed; the result."""
-    queue = _queue(args)
+def run_job(
+    args: argparse.Namespace, kind: str, params: dict, queue: JobQueue | None = None
+) -> dict:
+    """Submit (to `queue`, default the one of `args`), wait unless --no-wait, exit non-zero
+    if the job failed; the result."""
+    queue = queue or _queue(args)
     record = queue.submit(kind, params)
     if getattr(args, "no_wait", False):
         print(record["id"])
@@ -132,11 +135,11 @@ def _cmd_align(args: argparse.Namespace) -> int:
         "step_m": args.step,
         "method": args.method,
     }
-    result = run_job(args, "alignment", params)
+    queue = _queue(args)
+    result = run_job(args, "alignment", params, queue)
     if not result:
         return 0
     if args.apply:
-        queue = _queue(args)
         summary = queue.service.apply_offset(args.mission, *result["best_offset_m"])
         result["applied"] = {"model_version": summary["model_version"]}
     if args.json:
@@ -172,12 +175,12 @@ def _cmd_route(args: argparse.Namespace) -> int:
     }
     if (args.mission is None) == (args.cost_tif is None):
         raise UsageError("give exactly one of --mission or --cost-tif")
+    queue = _queue(args)
     if args.mission:
         params["mission"] = args.mission
     else:
-        queue = _queue(args)
         params["cost_raster"] = store_cost_raster(queue.service, Path(args.cost_tif))["id"]
-    result = run_job(args, "routes", params)
+    result = run_job(args, "routes", params, queue)
     if not result:
         return 0
     if args.out:

@@ -13,7 +13,6 @@ left behind and produces the same result.
 
 from __future__ import annotations
 
-import io
 import json
 import shutil
 import time
@@ -79,17 +78,6 @@ class JobKind:
     chunk: Callable[[JobContext, dict, dict, Progress], bytes] | None = None
     finish: Callable[[JobContext, dict, list[bytes], Progress], object] | None = None
     validate: Callable[[JobContext, dict], dict] | None = None
-
-
-def npz_bytes(**arrays: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    return buf.getvalue()
-
-
-def npz_arrays(blob: bytes) -> dict[str, np.ndarray]:
-    with np.load(io.BytesIO(blob)) as z:
-        return {k: z[k] for k in z.files}
 
 
 # --- probe: a job that only sleeps (checks a deployment's queue end to end) -----------------
@@ -348,10 +336,11 @@ def _routes_plan(ctx: JobContext, params: dict, progress: Progress) -> list[dict
 
 def _routes_chunk(ctx: JobContext, params: dict, leg: dict, progress: Progress) -> bytes:
     source = CostSource(ctx.service, _spec(params))
-    feature, _ = cost_leg(source, leg, params["margin_m"])
+    feature, crop_costs = cost_leg(source, leg, params["margin_m"])
     if params["cost_to_go"] and feature["geometry"] is not None:
         name = _cost_to_go_name(leg)
-        (ctx.files() / name).write_bytes(cost_to_go_tif(source, leg, feature["properties"]["crop"]))
+        crop = feature["properties"]["crop"]
+        (ctx.files() / name).write_bytes(cost_to_go_tif(source, leg, crop, crop_costs))
         feature["properties"]["cost_to_go"] = name
     return json.dumps(feature).encode()
 

@@ -28,7 +28,7 @@ from huey.exceptions import RetryTask
 from mollsvc.errors import MollsvcError, TilesError
 from mollsvc.service.missions import MissionService
 from workers.jobs import KINDS, JobContext, JobKind
-from workers.records import JobStore, StaleTask
+from workers.records import JobNotFound, JobStore, StaleTask
 from workers.settings import WorkerSettings
 
 log = logging.getLogger(__name__)
@@ -102,17 +102,15 @@ class JobQueue:
     def get(self, job_id: str) -> dict:
         return self.store.get(job_id)
 
-    def file(self, job_id: str, name: str) -> Path:
-        """A file a job wrote (named in its result's `files`)."""
+    def file(self, job_id: str, name: str) -> tuple[Path, str]:
+        """A file a done job wrote (named in its result's `files`) and its media type."""
         record = self.store.get(job_id)
         files = (record["result"] or {}).get("files", {}) if record["state"] == "done" else {}
         if name not in files:
-            from workers.records import JobNotFound
-
             raise JobNotFound(
                 f"job {job_id} has no file {name!r}; it has: {', '.join(files) or 'none'}"
             )
-        return self.files_root / job_id / name
+        return self.files_root / job_id / name, files[name]
 
     def wait(self, job_id: str, timeout: float | None = None, poll: float = 0.2) -> dict:
         """Block until the job is done or failed (or `timeout` seconds); its record."""

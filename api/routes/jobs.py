@@ -41,6 +41,5 @@ def get_job_file(
     job_id: str, name: str, jobs: JobsDep, _: Annotated[Caller, Depends(require_reader)]
 ) -> FileResponse:
     """A file named in a done job's `result.files` (e.g. costmap.tif, evidence.png)."""
-    path = jobs.file(job_id, name)
-    media = jobs.get(job_id)["result"]["files"][name]
+    path, media = jobs.file(job_id, name)
     return FileResponse(path, media_type=media, filename=f"{job_id}-{name}")

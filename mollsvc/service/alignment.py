@@ -34,6 +34,7 @@ from mollsvc.alignment import (
 from mollsvc.errors import InvalidParameters
 from mollsvc.service.features import FEATURE_SCALE, feature_layer_name
 from mollsvc.service.missions import MissionService, shift_cells
+from mollsvc.store.missions import pack_arrays, unpack_arrays
 from tiles.encode import encode_geotiff
 
 EXAMPLES_PER_PART = 200_000  # ≈0.2 s of "runs" work per part: more would be job overhead
@@ -123,24 +124,24 @@ def part_statistics(
 
 
 def stats_bytes(stats: ShiftStats) -> bytes:
-    buf = io.BytesIO()
-    np.savez(
-        buf,
-        indices=stats.indices,
-        G=stats.G,
-        b=stats.b,
-        yy=stats.yy,
-        n=stats.n,
-        n_dropped=stats.n_dropped,
+    """One part's statistics as an npz blob (the job stores it with the chunk)."""
+    return pack_arrays(
+        {
+            "indices": stats.indices,
+            "G": stats.G,
+            "b": stats.b,
+            "yy": np.float64(stats.yy),
+            "n": np.float64(stats.n),
+            "n_dropped": np.int64(stats.n_dropped),
+        }
     )
-    return buf.getvalue()
 
 
 def stats_from_bytes(blob: bytes) -> ShiftStats:
-    with np.load(io.BytesIO(blob)) as z:
-        return ShiftStats(
-            z["indices"], z["G"], z["b"], float(z["yy"]), float(z["n"]), int(z["n_dropped"])
-        )
+    z = unpack_arrays(blob)
+    return ShiftStats(
+        z["indices"], z["G"], z["b"], float(z["yy"]), float(z["n"]), int(z["n_dropped"])
+    )
 
 
 def finish_alignment(

@@ -211,13 +211,15 @@ def cost_leg(
 ) -> tuple[dict, np.ndarray | None]:
     """Plan one leg on crops of the source around its endpoints (a margin of `margin_m`,
     or half the leg's length if more), grown until the crop's answer is provably the whole
-    grid's (`plan_leg`). Returns the leg's
-    GeoJSON Feature and its path cells (n, 2) (None if there is no path)."""
+    grid's (`plan_leg`). Returns the leg's GeoJSON Feature and the costs (rows, cols) of
+    the crop it was proven on (None if there is no path)."""
     grid = source.grid
     res = grid.resolution
+    crops: list[np.ndarray] = []  # the last one read is the crop the path was proven on
 
     def read(row0: int, col0: int, rows: int, cols: int) -> np.ndarray:
-        return source.read(Window(col0, row0, cols, rows))
+        crops[:] = [source.read(Window(col0, row0, cols, rows))]
+        return crops[0]
 
     props = {"route": leg["route"], "leg": leg["leg"]}
     try:
@@ -238,7 +240,8 @@ def cost_leg(
         }, None
     path = planned.path
     cells = path.cells
-    costs = _costs_along(read, cells)
+    crop_costs = crops[0]
+    costs = crop_costs[cells[:, 0] - planned.crop.row0, cells[:, 1] - planned.crop.col0]
     step = np.hypot(*np.diff(cells, axis=0).T) * res
     mean_cost = 0.5 * (costs[1:] + costs[:-1])
     x, y = grid.rowcol_to_xy(cells[:, 0], cells[:, 1])
@@ -257,7 +260,7 @@ def cost_leg(
             "crops_tried": planned.attempts,
         },
     }
-    return feature, cells
+    return feature, crop_costs
 
 
 def _first_margin(leg: dict, margin_cells: float) -> int:
@@ -267,11 +270,11 @@ def _first_margin(leg: dict, margin_cells: float) -> int:
     return max(8, int(margin_cells), int(0.5 * length))
 
 
-def cost_to_go_tif(source: CostSource, leg: dict, crop: list[int]) -> bytes:
+def cost_to_go_tif(source: CostSource, leg: dict, crop: list[int], costs: np.ndarray) -> bytes:
     """The accumulated cost (cost × m) from the leg's start over the crop it was proven
-    on, as a georeferenced float32 GeoTIFF (NaN where unreachable)."""
+    on (`crop` row0, col0, rows, cols; `costs` its planning costs, as `cost_leg` returns
+    them), as a georeferenced float32 GeoTIFF (NaN where unreachable)."""
     row0, col0, rows, cols = crop
-    costs = source.read(Window(col0, row0, cols, rows))
     start = (leg["start"][0] - row0, leg["start"][1] - col0)
     acc = cost_to_go(
         costs, start, connectivity=source.spec.connectivity, resolution=source.grid.resolution
@@ -285,17 +288,6 @@ def cost_to_go_tif(source: CostSource, leg: dict, crop: list[int]) -> bytes:
         source.grid.window_transform(window),
         ["cost_to_go"],
     )
-
-
-def _costs_along(read, cells: np.ndarray, tile: int = 64) -> np.ndarray:
-    """Costs of path cells (n, 2), read tile by tile (only the tiles the path crosses)."""
-    out = np.empty(len(cells))
-    keys = cells // tile
-    for key in np.unique(keys, axis=0):
-        on = (keys == key).all(axis=1)
-        block = read(int(key[0]) * tile, int(key[1]) * tile, tile, tile)
-        out[on] = block[cells[on, 0] % tile, cells[on, 1] % tile]
-    return out
 
 
 def collect(features: list[dict], spec: CostSpec, version: int) -> dict:
