@@ -16,6 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from mollsvc.plots import png_figure
 from mollsvc.service.missions import Hyperparameters, MissionService
 from mollsvc.service.scenes import ingest, register_sample_scene
 from mollsvc.sim.courses import draw_courses
@@ -99,10 +100,34 @@ def _rgb(path) -> np.ndarray:
     return rgb.astype(np.uint8)
 
 
+def _service(args: argparse.Namespace) -> MissionService:
+    return MissionService.open(args.data_dir, args.database_url, args.cache_mb << 20)
+
+
+def _out(args: argparse.Namespace) -> Path:
+    """The results folder (created)."""
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def _drive_moll(args, service: MissionService, name: str, world, every_s: float = 1e9):
+    """One MOLL mission driving seeded courses one after another for --minutes: its
+    learning curve (scored every `every_s` of driving) and id."""
+    from mollsvc.cli import UsageError
+    from mollsvc.sim.learning_curve import moll_curve
+
+    try:
+        courses = draw_courses(world, 50, seed=args.seed, min_distance_m=args.min_distance)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    return moll_curve(service, name, world, courses, every_s=every_s, max_time_s=args.minutes * 60)
+
+
 def _cmd_table1(args: argparse.Namespace) -> int:
     from mollsvc.cli import UsageError
 
-    service = MissionService.open(args.data_dir, args.database_url, args.cache_mb << 20)
+    service = _service(args)
     name, world, image = _scene(args, service)
     try:
         courses = draw_courses(
@@ -123,7 +148,7 @@ def _cmd_table1(args: argparse.Namespace) -> int:
 
     results = run_table1(world, courses, new_client, log=log)
     report = {"scene": name, "seed": args.seed, **summary(results, courses)}
-    out = Path(args.out)
+    out = _out(args)
     path = write_report(report, out)
     for c in courses:
         plot_course(image, world, c, results[c.index], out / f"{name}-course-{c.index}.png")
@@ -138,12 +163,11 @@ def _cmd_table1(args: argparse.Namespace) -> int:
 
 
 def _cmd_learning_curve(args: argparse.Namespace) -> int:
-    from mollsvc.cli import UsageError
     from mollsvc.costs import to_log_cost
     from mollsvc.sim import learning_curve as lc
     from mollsvc.sim.world import DEFAULT_CLASS_COSTS
 
-    service = MissionService.open(args.data_dir, args.database_url, args.cache_mb << 20)
+    service = _service(args)
     name, world, _ = _scene(args, service)
     fs_id = service.scenes.open(name).manifest["default_feature_set"]
     features = lc.scene_features(service, name, fs_id)
@@ -174,13 +198,7 @@ def _cmd_learning_curve(args: argparse.Namespace) -> int:
         predicted = lc.hand_trained_log_cost(training, features, table, args.seed)
         report["hand_trained_mae"] = lc.mae(predicted, truth, everywhere)
         report["hand_trained_scenes"] = [img for img, _ in args.train]
-    try:
-        courses = draw_courses(world, 50, seed=args.seed, min_distance_m=args.min_distance)
-    except ValueError as exc:
-        raise UsageError(str(exc)) from None
-    curve, mission = lc.moll_curve(
-        service, name, world, courses, every_s=args.every, max_time_s=args.minutes * 60
-    )
+    curve, mission = _drive_moll(args, service, name, world, args.every)
     report.update(
         mission=mission,
         times_s=curve.times_s,
@@ -191,8 +209,7 @@ def _cmd_learning_curve(args: argparse.Namespace) -> int:
         report["moll_below_hand_trained_after_s"] = lc.first_time_below(
             curve, report["hand_trained_mae"]
         )
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = _out(args)
     (out / f"{name}-learning-curve.json").write_text(json.dumps(report, indent=1))
     lc.plot_curve(report, out / f"{name}-learning-curve.png")
     if args.json:
@@ -224,14 +241,11 @@ def _cmd_alignment(args: argparse.Namespace) -> int:
     from mollsvc.sim import learning_curve as lc
     from mollsvc.sim.world import misregistered
 
-    service = MissionService.open(args.data_dir, args.database_url, args.cache_mb << 20)
+    service = _service(args)
     name, imagery_world, _ = _scene(args, service)
     shift = (-args.west, args.north)
     world = misregistered(imagery_world, shift)  # what the vehicle meets on the ground
-    courses = draw_courses(world, 50, seed=args.seed, min_distance_m=args.min_distance)
-    curve, mission = lc.moll_curve(
-        service, name, world, courses, every_s=1e9, max_time_s=args.minutes * 60
-    )
+    curve, mission = _drive_moll(args, service, name, world)
     grid = world.grid
     truth = to_log_cost(world.cost)
     unsensed = ~curve.sensed
@@ -245,8 +259,7 @@ def _cmd_alignment(args: argparse.Namespace) -> int:
     found = result_json(result, base)
     service.apply_offset(mission, *found["best_offset_m"])
     after = prior_mae()
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = _out(args)
     step = result.grid.step_m
     error = np.subtract(found["best_offset_on_grid_m"], shift)
     report = {
@@ -284,12 +297,9 @@ def _cmd_feature_selection(args: argparse.Namespace) -> int:
     from mollsvc.learning import BayesianLinearModel
     from mollsvc.sim import learning_curve as lc
 
-    service = MissionService.open(args.data_dir, args.database_url, args.cache_mb << 20)
+    service = _service(args)
     name, world, _ = _scene(args, service)
-    courses = draw_courses(world, 50, seed=args.seed, min_distance_m=args.min_distance)
-    curve, mission = lc.moll_curve(
-        service, name, world, courses, every_s=1e9, max_time_s=args.minutes * 60
-    )
+    curve, mission = _drive_moll(args, service, name, world)
     record = service.mission(mission)
     hyper = service.hyper(record)
     _, kept = service.feature_selection(mission)
@@ -327,8 +337,7 @@ def _cmd_feature_selection(args: argparse.Namespace) -> int:
             "learn_s": round(learn_s, 4),
             "mae_unsensed": lc.mae(mu.reshape(truth.shape), truth, unsensed),
         }
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = _out(args)
     (out / f"{name}-feature-selection.json").write_text(json.dumps(report, indent=1))
     _plot_selection(report, out / f"{name}-feature-selection.png")
     if args.json:
@@ -347,21 +356,13 @@ def _cmd_feature_selection(args: argparse.Namespace) -> int:
 
 
 def _plot_selection(report: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5.5, 4), dpi=110)
-    for label, m in report["models"].items():
-        ax.scatter(m["learn_s"] * 1000, m["mae_unsensed"], s=60, label=f"{label} (k={m['k']})")
-    ax.set_xlabel("learning time for all examples (ms)")
-    ax.set_ylabel("log-scale MAE on unsensed cells (ln cost)")
-    ax.set_title(f"full features vs ARD subset — {report['scene']}", fontsize=10)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    with png_figure(path, (5.5, 4)) as (_fig, ax):
+        for label, m in report["models"].items():
+            ax.scatter(m["learn_s"] * 1000, m["mae_unsensed"], s=60, label=f"{label} (k={m['k']})")
+        ax.set_xlabel("learning time for all examples (ms)")
+        ax.set_ylabel("log-scale MAE on unsensed cells (ln cost)")
+        ax.set_title(f"full features vs ARD subset — {report['scene']}", fontsize=10)
+        ax.legend(fontsize=8)
 
 
 def _scene_options(p: argparse.ArgumentParser) -> None:

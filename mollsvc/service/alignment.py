@@ -32,6 +32,7 @@ from mollsvc.alignment import (
     shift_statistics,
 )
 from mollsvc.errors import InvalidParameters
+from mollsvc.plots import png_figure
 from mollsvc.service.features import FEATURE_SCALE, feature_layer_name
 from mollsvc.service.missions import MissionService, shift_cells
 from mollsvc.store.missions import pack_arrays, unpack_arrays
@@ -205,36 +206,28 @@ def surface_geotiff(result: AlignmentResult) -> bytes:
 
 def surface_png(result: AlignmentResult, base: tuple[float, float]) -> bytes:
     """A plot of the evidence surface with the best shift marked (PNG)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     grid = result.grid
     extent = grid.margin * grid.resolution
     half = grid.step_m / 2
-    fig, ax = plt.subplots(figsize=(5.2, 4.4), dpi=110)
-    image = ax.imshow(
-        result.surface - result.surface.max(),
-        extent=(-extent - half, extent + half, -extent - half, extent + half),
-        origin="upper",
-        cmap="viridis",
-    )
-    ax.plot([result.best.east_m], [result.best.north_m], "r+", ms=14, mew=2, label="best")
-    ax.plot([0], [0], "wx", ms=8, mew=2, label="current offset")
-    ax.set_xlabel("east shift (m)")
-    ax.set_ylabel("north shift (m)")
-    ax.set_title(
-        f"log evidence − max (nats); best ({base[0] + result.best.east_m:.2f}, "
-        f"{base[1] + result.best.north_m:.2f}) m",
-        fontsize=9,
-    )
-    ax.legend(loc="lower right", fontsize=8)
-    fig.colorbar(image, ax=ax, label="nats")
     buf = io.BytesIO()
-    fig.tight_layout()
-    fig.savefig(buf, format="png")
-    plt.close(fig)
+    with png_figure(buf, (5.2, 4.4)) as (fig, ax):
+        image = ax.imshow(
+            result.surface - result.surface.max(),
+            extent=(-extent - half, extent + half, -extent - half, extent + half),
+            origin="upper",
+            cmap="viridis",
+        )
+        ax.plot([result.best.east_m], [result.best.north_m], "r+", ms=14, mew=2, label="best")
+        ax.plot([0], [0], "wx", ms=8, mew=2, label="current offset")
+        ax.set_xlabel("east shift (m)")
+        ax.set_ylabel("north shift (m)")
+        ax.set_title(
+            f"log evidence − max (nats); best ({base[0] + result.best.east_m:.2f}, "
+            f"{base[1] + result.best.north_m:.2f}) m",
+            fontsize=9,
+        )
+        ax.legend(loc="lower right", fontsize=8)
+        fig.colorbar(image, ax=ax, label="nats")
     return buf.getvalue()
 
 

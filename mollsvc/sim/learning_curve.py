@@ -19,6 +19,7 @@ from rasterio.windows import Window
 
 from mollsvc.costs import to_log_cost
 from mollsvc.learning import SufficientStats
+from mollsvc.plots import png_figure
 from mollsvc.service.features import feature_layer_name
 from mollsvc.service.missions import MissionService
 from mollsvc.sim.courses import Course
@@ -175,22 +176,14 @@ def first_time_below(curve: Curve, level: float) -> float | None:
 
 
 def plot_curve(report: dict, path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=110)
-    minutes = np.asarray(report["times_s"]) / 60.0
-    ax.plot(minutes, report["moll_mae"], "-o", ms=3, label="MOLL online")
-    if report.get("hand_trained_mae") is not None:
-        ax.axhline(report["hand_trained_mae"], color="C1", ls="--", label="hand-trained MLP")
-    ax.axhline(report["oracle_mae"], color="C2", ls=":", label="oracle batch fit (linear)")
-    ax.axhline(report["constant_mae"], color="0.5", ls="-.", lw=1, label="constant map")
-    ax.set_xlabel("driving time (min)")
-    ax.set_ylabel("log-scale MAE on unsensed cells (ln cost)")
-    ax.set_title(f"learning curve — {report['scene']}", fontsize=10)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    with png_figure(path, (6.4, 4.2)) as (_fig, ax):
+        minutes = np.asarray(report["times_s"]) / 60.0
+        ax.plot(minutes, report["moll_mae"], "-o", ms=3, label="MOLL online")
+        if report.get("hand_trained_mae") is not None:
+            ax.axhline(report["hand_trained_mae"], color="C1", ls="--", label="hand-trained MLP")
+        ax.axhline(report["oracle_mae"], color="C2", ls=":", label="oracle batch fit (linear)")
+        ax.axhline(report["constant_mae"], color="0.5", ls="-.", lw=1, label="constant map")
+        ax.set_xlabel("driving time (min)")
+        ax.set_ylabel("log-scale MAE on unsensed cells (ln cost)")
+        ax.set_title(f"learning curve — {report['scene']}", fontsize=10)
+        ax.legend(fontsize=8)

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from mollsvc.plots import png_figure
 from mollsvc.sim.courses import Course
 from mollsvc.sim.drive import MODES, DriveParams, PriorClient, RunResult, drive
 from mollsvc.sim.perception import Perception
@@ -160,41 +161,35 @@ def plot_course(
     path: Path,
 ) -> Path:
     """The imagery (rows, cols, 3) with each mode's driven track, start and goal (PNG)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     grid = world.grid
     left, bottom, right, top = grid.bounds
-    fig, ax = plt.subplots(figsize=(7, 7), dpi=110)
-    ax.imshow(image, extent=(left, right, bottom, top))
-    colours = {"perception": "#ff3b1f", "moll": "#00c8ff", "oracle": "#ffe100"}
-    tracks = np.vstack([r.track for r in runs.values()])
-    pad = 30.0
-    (x0, y0), (x1, y1) = np.nanmin(tracks, axis=0) - pad, np.nanmax(tracks, axis=0) + pad
-    for mode, result in runs.items():
-        t = result.track
-        ax.plot(
-            t[:, 0],
-            t[:, 1],
-            color=colours.get(mode, "white"),
-            lw=2.4,
-            alpha=0.9,
-            label=f"{mode}: {result.time_s:.0f} s, {result.distance_m:.0f} m, "
-            f"{result.interventions} int.",
-        )
-    ax.plot(*course.start, "wo", ms=7, mec="k")
-    ax.plot(*course.goal, "w*", ms=12, mec="k")
-    ax.set_xlim(max(x0, left), min(x1, right))
-    ax.set_ylim(max(y0, bottom), min(y1, top))
-    ax.set_xlabel("easting (m)")
-    ax.set_ylabel("northing (m)")
-    ax.set_title(f"course {course.index}: start ○ → goal ★", fontsize=10)
-    ax.legend(loc="lower left", fontsize=8, framealpha=0.85)
-    ax.ticklabel_format(useOffset=False, style="plain")
-    ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(4))
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    from matplotlib.ticker import MaxNLocator
+
+    with png_figure(path, (7, 7)) as (_fig, ax):
+        ax.imshow(image, extent=(left, right, bottom, top))
+        colours = {"perception": "#ff3b1f", "moll": "#00c8ff", "oracle": "#ffe100"}
+        tracks = np.vstack([r.track for r in runs.values()])
+        pad = 30.0
+        (x0, y0), (x1, y1) = np.nanmin(tracks, axis=0) - pad, np.nanmax(tracks, axis=0) + pad
+        for mode, result in runs.items():
+            t = result.track
+            ax.plot(
+                t[:, 0],
+                t[:, 1],
+                color=colours.get(mode, "white"),
+                lw=2.4,
+                alpha=0.9,
+                label=f"{mode}: {result.time_s:.0f} s, {result.distance_m:.0f} m, "
+                f"{result.interventions} int.",
+            )
+        ax.plot(*course.start, "wo", ms=7, mec="k")
+        ax.plot(*course.goal, "w*", ms=12, mec="k")
+        ax.set_xlim(max(x0, left), min(x1, right))
+        ax.set_ylim(max(y0, bottom), min(y1, top))
+        ax.set_xlabel("easting (m)")
+        ax.set_ylabel("northing (m)")
+        ax.set_title(f"course {course.index}: start ○ → goal ★", fontsize=10)
+        ax.legend(loc="lower left", fontsize=8, framealpha=0.85)
+        ax.ticklabel_format(useOffset=False, style="plain")
+        ax.xaxis.set_major_locator(MaxNLocator(4))
     return path
