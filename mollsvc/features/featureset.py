@@ -84,9 +84,9 @@ class FeatureSet:
         digest = hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()
         return f"fs-{digest[:12]}"
 
-    def rescale(self, raw: np.ndarray) -> np.ndarray:
+    def rescale(self, raw: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """Raw features (k_raw, …) → [-1, 1] with the stored ranges, clipped; float32."""
-        return rescale(raw, self.low, self.high)
+        return rescale(raw, self.low, self.high, out)
 
     def to_dict(self) -> dict:
         params = asdict(self.params)
@@ -127,12 +127,17 @@ class FeatureSet:
         return cls.from_dict(json.loads(Path(path).read_text()))
 
 
-def rescale(raw: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
-    """Raw features (k_raw, …) → [-1, 1]: `low` ↦ -1, `high` ↦ 1, clipped; float32."""
+def rescale(
+    raw: np.ndarray, low: np.ndarray, high: np.ndarray, out: np.ndarray | None = None
+) -> np.ndarray:
+    """Raw features (k_raw, …) → [-1, 1]: `low` ↦ -1, `high` ↦ 1, clipped; float32 (written
+    into `out`, shaped like `raw`, when given)."""
     shape = (-1,) + (1,) * (raw.ndim - 1)
     lo = np.asarray(low, np.float32).reshape(shape)
     span = np.asarray(high - low, np.float32).reshape(shape)
-    scaled = (raw - lo) * (np.float32(2.0) / span) - np.float32(1.0)
+    scaled = np.subtract(raw, lo, out=out, dtype=np.float32)
+    scaled *= np.float32(2.0) / span
+    scaled -= np.float32(1.0)
     return np.clip(scaled, -1.0, 1.0, out=scaled)
 
 

@@ -10,25 +10,65 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from sklearn.mixture import GaussianMixture
+from threadpoolctl import threadpool_limits
 
-CHUNK = 1 << 16
+CHUNK = 1 << 13
+"""Pixels per step: the step's temporaries (a few × components × CHUNK float32) stay in cache."""
+
+
+@njit(cache=True, nogil=True)
+def _half_mahalanobis(
+    x: np.ndarray, factors: np.ndarray, shifts: np.ndarray, out: np.ndarray
+) -> None:
+    """out[c, p] = -½ ‖U_cᵀ x_p − s_c‖² for x (d, n), U (c, d, d) upper triangular, s (c, d).
+
+    Pixels are the innermost loop (vectorised); U_c's lower triangle (zeros) is skipped.
+    """
+    c_count, d = shifts.shape
+    n = x.shape[1]
+    y = np.empty(n, np.float32)
+    for c in range(c_count):
+        acc = out[c]
+        acc[:] = 0.0
+        for j in range(d):
+            y[:] = -shifts[c, j]
+            for i in range(j + 1):
+                u = factors[c, i, j]
+                row = x[i]
+                for p in range(n):
+                    y[p] += u * row[p]
+            for p in range(n):
+                acc[p] += y[p] * y[p]
+        for p in range(n):
+            acc[p] *= np.float32(-0.5)
 
 
 @dataclass(frozen=True)
 class MixtureModel:
-    """Fitted mixture: weights (c,), means (c, d), Cholesky factors of precisions (c, d, d)."""
+    """Fitted mixture: weights (c,), means (c, d), upper-triangular Cholesky factors U_c of
+    the precisions (c, d, d), precision_c = U_c U_cᵀ."""
 
     weights: np.ndarray
     means: np.ndarray
     precisions_cholesky: np.ndarray
 
+    def __post_init__(self) -> None:
+        if np.any(np.tril(self.precisions_cholesky, -1)):
+            raise ValueError("precision Cholesky factors must be upper triangular")
+
     @classmethod
     def fit(cls, samples: np.ndarray, components: int, seed: int) -> MixtureModel:
-        """Fit to samples (n, d) with a fixed seed (reproducible)."""
-        gmm = GaussianMixture(
-            n_components=components, covariance_type="full", random_state=seed, reg_covar=1e-4
-        ).fit(samples.astype(np.float64))
+        """Fit to samples (n, d) with a fixed seed (reproducible).
+
+        BLAS runs on one thread: for these small products its threads cost more than they
+        give (measured 0.4 s vs 1.9 s for 20 000 × 7 samples on 2 cores, same result).
+        """
+        with threadpool_limits(1):
+            gmm = GaussianMixture(
+                n_components=components, covariance_type="full", random_state=seed, reg_covar=1e-4
+            ).fit(samples.astype(np.float64))
         return cls(gmm.weights_, gmm.means_, gmm.precisions_cholesky_)
 
     @property
@@ -47,35 +87,30 @@ class MixtureModel:
         gmm.covariances_ = np.linalg.inv(gmm.precisions_)
         return gmm
 
-    def memberships(self, x: np.ndarray) -> np.ndarray:
+    def memberships(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """Posterior component probabilities of points stored feature-major.
 
-        x (d, n) → (c, n) float32, columns sum to 1; equals `predict_proba(x.T).T`.
-        log p(c | x) ∝ log w_c + log|L_c| − ½‖L_cᵀ(x − μ_c)‖², L_c the precision Cholesky
-        factor; all components in one (c·d, d) × (d, n) product per chunk. Call with BLAS
-        limited to one thread when running several in parallel (small products).
+        x (d, n) → (c, n) float32 (written into `out` when given), columns sum to 1; equals
+        `predict_proba(x.T).T`.
+        log p(c | x) ∝ log w_c + log|U_c| − ½‖U_cᵀ(x − μ_c)‖², U_c the upper-triangular
+        Cholesky factor of the precision (scikit-learn's convention); the quadratic forms
+        are one fused, GIL-free kernel over chunks of pixels, the normalisation numpy's.
         """
         c, d = self.means.shape
-        factors = np.concatenate([f.T for f in self.precisions_cholesky]).astype(np.float32)
-        shifts = np.concatenate(
-            [f.T @ m for m, f in zip(self.means, self.precisions_cholesky, strict=True)]
-        ).astype(np.float32)[:, None]
+        factors = self.precisions_cholesky.astype(np.float32)
+        shifts = np.einsum("cij,ci->cj", self.precisions_cholesky, self.means).astype(np.float32)
         log_det = np.log(np.diagonal(self.precisions_cholesky, axis1=1, axis2=2)).sum(axis=1)
         const = (np.log(self.weights) + log_det - 0.5 * d * np.log(2 * np.pi)).astype(np.float32)
         n = x.shape[1]
-        out = np.empty((c, n), np.float32)
+        out = np.empty((c, n), np.float32) if out is None else out
         for start in range(0, n, CHUNK):
-            xs = x[:, start : start + CHUNK].astype(np.float32, copy=False)
-            y = factors @ xs
-            y -= shifts
-            y *= y
-            logp = y.reshape(c, d, -1).sum(axis=1)
-            logp *= np.float32(-0.5)
+            xs = np.ascontiguousarray(x[:, start : start + CHUNK], np.float32)
+            logp = out[:, start : start + xs.shape[1]]
+            _half_mahalanobis(xs, factors, shifts, logp)
             logp += const[:, None]
             logp -= logp.max(axis=0, keepdims=True)
             np.exp(logp, out=logp)
             logp /= logp.sum(axis=0, keepdims=True)
-            out[:, start : start + xs.shape[1]] = logp
         return out
 
     def to_dict(self) -> dict:

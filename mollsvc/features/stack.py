@@ -83,9 +83,16 @@ def raw_features(block: BlockInputs, params: FeatureParams, resolution_m: float)
 
 
 def feature_stack(raw: np.ndarray, featureset: FeatureSet) -> np.ndarray:
-    """Raw features (k_raw, rows, cols) → stack (k, rows, cols) float32 of `featureset.names`."""
-    scaled = featureset.rescale(raw)
-    k_raw, rows, cols = scaled.shape
-    memberships = featureset.mixture.memberships(scaled.reshape(k_raw, -1))
-    const = np.ones((1, rows, cols), np.float32)
-    return np.concatenate([scaled, memberships.reshape(-1, rows, cols), const])
+    """Raw features (k_raw, rows, cols) → stack (k, rows, cols) float32 of `featureset.names`.
+
+    Filled in place in one array (rescaled raw features, memberships, constant).
+    """
+    k_raw, rows, cols = raw.shape
+    stack = np.empty((len(featureset.names), rows, cols), np.float32)
+    scaled = featureset.rescale(raw, out=stack[:k_raw])
+    c = featureset.mixture.components
+    featureset.mixture.memberships(
+        scaled.reshape(k_raw, -1), out=stack[k_raw : k_raw + c].reshape(c, -1)
+    )
+    stack[-1] = 1.0
+    return stack

@@ -70,15 +70,22 @@ def _gabor_factors(wavelength_px: float, orientations: int) -> list[tuple]:
     return groups
 
 
-def _filter(image: np.ndarray, kx: np.ndarray, ky: np.ndarray) -> np.ndarray:
-    # OpenCV correlates; flipping the kernels makes it a convolution
-    return cv2.sepFilter2D(
-        image,
-        cv2.CV_32F,
-        np.ascontiguousarray(kx[::-1], np.float32),
-        np.ascontiguousarray(ky[::-1], np.float32),
-        borderType=cv2.BORDER_REFLECT_101,
-    )
+def _convolve_1d(image: np.ndarray, kernel: np.ndarray, axis: int, out: np.ndarray) -> np.ndarray:
+    """`image` convolved with a real 1-D `kernel` along `axis` (1: along rows, 0: down columns),
+    into `out`.
+
+    A 1-D kernel given to cv2.filter2D runs one pass, where sepFilter2D with a unit second
+    kernel runs two (measured 2–3× slower); OpenCV correlates, so the kernel is flipped.
+    Writing into reused buffers avoids a fresh allocation (page faults) per pass.
+    """
+    flipped = np.ascontiguousarray(kernel[::-1], np.float32)
+    shaped = flipped[None, :] if axis == 1 else flipped[:, None]
+    return cv2.filter2D(image, cv2.CV_32F, shaped, dst=out, borderType=cv2.BORDER_REFLECT_101)
+
+
+def _is_real(kernel: np.ndarray) -> bool:
+    """True for a factor whose imaginary part vanishes (θ = 0 or π/2)."""
+    return bool(np.abs(kernel.imag).max() <= 1e-12 * np.abs(kernel.real).max())
 
 
 def gabor_max_response(
@@ -87,25 +94,36 @@ def gabor_max_response(
     """Max over orientations of |intensity ∗ kernel_θ| for the kernels of `gabor_kernels`.
 
     `intensity` (rows, cols) float32 → (rows, cols) float32; exact away from the edges by
-    `gabor_radius` (edges reflect). Separable 1-D passes: 6 per pair of orientations.
+    `gabor_radius` (edges reflect). Separable 1-D passes: at most 6 per pair of orientations,
+    fewer where a factor is real. With g = a(x) b(y), the row pass gives R + iI, the column
+    pass (R + iI) ∗ b = (rr − ii) + i(ri + ir); the mirrored orientation (ā) gives
+    (rr + ii) + i(ri − ir).
     """
     image = np.ascontiguousarray(intensity, np.float32)
-    one = np.ones(1)
     groups = _gabor_factors(wavelength_px, orientations)
     env = np.abs(groups[0][0])
     norm = np.float32(1.0 / env.sum() ** 2)
-    blur = _filter(image, env, env)
+    buf = np.empty((9, *image.shape), np.float32)
+    row_re, row_im, rr, ri, ir, ii, real, imag, blur = buf
+    _convolve_1d(_convolve_1d(image, env, 1, real), env, 0, blur)
+    zero = np.zeros_like(image)
     best = np.zeros_like(image)
     for a, b, dc, dc_mirror in groups:
-        row_re, row_im = _filter(image, a.real, one), _filter(image, a.imag, one)
-        rr, ri = _filter(row_re, one, b.real), _filter(row_re, one, b.imag)
-        ir, ii = _filter(row_im, one, b.real), _filter(row_im, one, b.imag)
-        pairs = [(rr - ii, ri + ir, dc)]
-        if dc_mirror is not None:
-            pairs.append((rr + ii, ri - ir, dc_mirror))
-        for real, imag, weight in pairs:
-            real -= np.float32(weight) * blur
-            np.maximum(best, cv2.magnitude(real, imag), out=best)
+        complex_a, complex_b = not _is_real(a), not _is_real(b)
+        _convolve_1d(image, a.real, 1, row_re)
+        _convolve_1d(row_re, b.real, 0, rr)
+        x_ri = _convolve_1d(row_re, b.imag, 0, ri) if complex_b else zero
+        x_ir, x_ii = zero, zero
+        if complex_a:
+            _convolve_1d(image, a.imag, 1, row_im)
+            x_ir = _convolve_1d(row_im, b.real, 0, ir)
+            x_ii = _convolve_1d(row_im, b.imag, 0, ii) if complex_b else zero
+        signs = [(-1.0, 1.0, dc)] + ([(1.0, -1.0, dc_mirror)] if dc_mirror is not None else [])
+        for sign_ii, sign_ir, weight in signs:
+            np.add(rr, x_ii, out=real) if sign_ii > 0 else np.subtract(rr, x_ii, out=real)
+            np.add(x_ri, x_ir, out=imag) if sign_ir > 0 else np.subtract(x_ri, x_ir, out=imag)
+            cv2.scaleAdd(blur, -float(weight), real, dst=real)
+            np.maximum(best, cv2.magnitude(real, imag, magnitude=row_im), out=best)
     best *= norm
     return best
 

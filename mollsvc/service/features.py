@@ -158,7 +158,7 @@ def _block_stack(
     raw = raw_features(block, featureset.params, scene.grid.resolution)
     rows = slice(halo, halo + int(core.height))
     cols = slice(halo, halo + int(core.width))
-    stack = feature_stack(np.ascontiguousarray(raw[:, rows, cols]), featureset)
+    stack = feature_stack(raw[:, rows, cols], featureset)
     stack *= np.float32(1.0 / FEATURE_SCALE)
     stored = np.rint(stack, out=stack).astype(np.int8)
     stored[:, ~block.valid[rows, cols]] = FEATURE_NODATA
