@@ -9,25 +9,26 @@ import cv2
 import numpy as np
 
 
+def _interleaved(rgb: np.ndarray) -> np.ndarray:
+    """(3, rows, cols) → (rows, cols, 3) contiguous, as OpenCV's colour conversions take it
+    (cv2.merge: ~5× faster than a numpy transpose copy)."""
+    return cv2.merge([np.ascontiguousarray(band, np.float32) for band in rgb])
+
+
 def hsv_features(rgb: np.ndarray) -> dict[str, np.ndarray]:
     """HSV with hue as (sin h, cos h) — hue is an angle, so never used raw.
 
     `rgb` (3, rows, cols) float32 in [0, 1] → hue_sin, hue_cos in [-1, 1]; saturation and
     value in [0, 1]; each (rows, cols) float32. Grey pixels (s = 0) get hue 0.
     """
-    hsv = cv2.cvtColor(np.ascontiguousarray(np.moveaxis(rgb, 0, -1)), cv2.COLOR_RGB2HSV)
-    hue = np.deg2rad(hsv[..., 0])
-    return {
-        "hue_sin": np.sin(hue),
-        "hue_cos": np.cos(hue),
-        "saturation": hsv[..., 1].copy(),
-        "value": hsv[..., 2].copy(),
-    }
+    hue, saturation, value = cv2.split(cv2.cvtColor(_interleaved(rgb), cv2.COLOR_RGB2HSV))
+    hue_cos, hue_sin = cv2.polarToCart(None, hue, angleInDegrees=True)
+    return {"hue_sin": hue_sin, "hue_cos": hue_cos, "saturation": saturation, "value": value}
 
 
 def grey_intensity(rgb: np.ndarray) -> np.ndarray:
     """Luma 0.299 R + 0.587 G + 0.114 B of (3, rows, cols) float32 RGB → (rows, cols) float32."""
-    return cv2.cvtColor(np.ascontiguousarray(np.moveaxis(rgb, 0, -1)), cv2.COLOR_RGB2GRAY)
+    return cv2.cvtColor(_interleaved(rgb), cv2.COLOR_RGB2GRAY)
 
 
 def to_unit_float(data: np.ndarray) -> np.ndarray:

@@ -20,28 +20,34 @@ CHUNK = 1 << 13
 
 @njit(cache=True, nogil=True)
 def _half_mahalanobis(
-    x: np.ndarray, factors: np.ndarray, shifts: np.ndarray, out: np.ndarray
+    x: np.ndarray,
+    factors: np.ndarray,
+    shifts: np.ndarray,
+    out: np.ndarray,
+    start: int,
+    stop: int,
+    y: np.ndarray,
 ) -> None:
-    """out[c, p] = -½ ‖U_cᵀ x_p − s_c‖² for x (d, n), U (c, d, d) upper triangular, s (c, d).
+    """out[c, p] = -½ ‖U_cᵀ x_p − s_c‖² for pixels start ≤ p < stop of x (d, n), U (c, d, d)
+    upper triangular, s (c, d); `y` is scratch of at least stop − start floats.
 
     Pixels are the innermost loop (vectorised); U_c's lower triangle (zeros) is skipped.
     """
     c_count, d = shifts.shape
-    n = x.shape[1]
-    y = np.empty(n, np.float32)
+    m = stop - start
     for c in range(c_count):
-        acc = out[c]
+        acc = out[c, start:stop]
         acc[:] = 0.0
         for j in range(d):
-            y[:] = -shifts[c, j]
+            y[:m] = -shifts[c, j]
             for i in range(j + 1):
                 u = factors[c, i, j]
-                row = x[i]
-                for p in range(n):
+                row = x[i, start:stop]
+                for p in range(m):
                     y[p] += u * row[p]
-            for p in range(n):
+            for p in range(m):
                 acc[p] += y[p] * y[p]
-        for p in range(n):
+        for p in range(m):
             acc[p] *= np.float32(-0.5)
 
 
@@ -103,10 +109,12 @@ class MixtureModel:
         const = (np.log(self.weights) + log_det - 0.5 * d * np.log(2 * np.pi)).astype(np.float32)
         n = x.shape[1]
         out = np.empty((c, n), np.float32) if out is None else out
+        x = np.ascontiguousarray(x, np.float32)
+        scratch = np.empty(CHUNK, np.float32)
         for start in range(0, n, CHUNK):
-            xs = np.ascontiguousarray(x[:, start : start + CHUNK], np.float32)
-            logp = out[:, start : start + xs.shape[1]]
-            _half_mahalanobis(xs, factors, shifts, logp)
+            stop = min(start + CHUNK, n)
+            _half_mahalanobis(x, factors, shifts, out, start, stop, scratch)
+            logp = out[:, start:stop]
             logp += const[:, None]
             logp -= logp.max(axis=0, keepdims=True)
             np.exp(logp, out=logp)

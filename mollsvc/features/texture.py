@@ -11,6 +11,7 @@ import math
 
 import cv2
 import numpy as np
+from numba import njit
 
 
 def gabor_radius(wavelength_px: float) -> int:
@@ -88,6 +89,30 @@ def _is_real(kernel: np.ndarray) -> bool:
     return bool(np.abs(kernel.imag).max() <= 1e-12 * np.abs(kernel.real).max())
 
 
+@njit(cache=True, nogil=True)
+def _take_max(
+    best: np.ndarray,
+    rr: np.ndarray,
+    ii: np.ndarray,
+    ri: np.ndarray,
+    ir: np.ndarray,
+    blur: np.ndarray,
+    dc: float,
+    sign_ii: float,
+    sign_ir: float,
+) -> None:
+    """best = max(best, |(rr + sign_ii·ii − dc·blur) + i(ri + sign_ir·ir)|), in one pass.
+
+    All arrays (rows, cols) float32 of one shape.
+    """
+    w, s_ii, s_ir = np.float32(dc), np.float32(sign_ii), np.float32(sign_ir)
+    for r in range(best.shape[0]):
+        for c in range(best.shape[1]):
+            real = rr[r, c] + s_ii * ii[r, c] - w * blur[r, c]
+            imag = ri[r, c] + s_ir * ir[r, c]
+            best[r, c] = max(best[r, c], np.sqrt(real * real + imag * imag))
+
+
 def gabor_max_response(
     intensity: np.ndarray, wavelength_px: float, orientations: int = 10
 ) -> np.ndarray:
@@ -103,9 +128,9 @@ def gabor_max_response(
     groups = _gabor_factors(wavelength_px, orientations)
     env = np.abs(groups[0][0])
     norm = np.float32(1.0 / env.sum() ** 2)
-    buf = np.empty((9, *image.shape), np.float32)
-    row_re, row_im, rr, ri, ir, ii, real, imag, blur = buf
-    _convolve_1d(_convolve_1d(image, env, 1, real), env, 0, blur)
+    buf = np.empty((7, *image.shape), np.float32)
+    row_re, row_im, rr, ri, ir, ii, blur = buf
+    _convolve_1d(_convolve_1d(image, env, 1, row_re), env, 0, blur)
     zero = np.zeros_like(image)
     best = np.zeros_like(image)
     for a, b, dc, dc_mirror in groups:
@@ -118,12 +143,9 @@ def gabor_max_response(
             _convolve_1d(image, a.imag, 1, row_im)
             x_ir = _convolve_1d(row_im, b.real, 0, ir)
             x_ii = _convolve_1d(row_im, b.imag, 0, ii) if complex_b else zero
-        signs = [(-1.0, 1.0, dc)] + ([(1.0, -1.0, dc_mirror)] if dc_mirror is not None else [])
-        for sign_ii, sign_ir, weight in signs:
-            np.add(rr, x_ii, out=real) if sign_ii > 0 else np.subtract(rr, x_ii, out=real)
-            np.add(x_ri, x_ir, out=imag) if sign_ir > 0 else np.subtract(x_ri, x_ir, out=imag)
-            cv2.scaleAdd(blur, -float(weight), real, dst=real)
-            np.maximum(best, cv2.magnitude(real, imag, magnitude=row_im), out=best)
+        _take_max(best, rr, x_ii, x_ri, x_ir, blur, dc, -1.0, 1.0)
+        if dc_mirror is not None:
+            _take_max(best, rr, x_ii, x_ri, x_ir, blur, dc_mirror, 1.0, -1.0)
     best *= norm
     return best
 

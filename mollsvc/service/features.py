@@ -12,6 +12,7 @@ from collections import deque
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 
+import cv2
 import numpy as np
 from rasterio.windows import Window
 from threadpoolctl import threadpool_limits
@@ -31,6 +32,7 @@ from mollsvc.features.elevation import fill_missing
 from mollsvc.features.featureset import rescale
 from tiles.cog import COG_BLOCK, CogWriter
 from tiles.errors import InvalidInput
+from tiles.memory import retain_freed_memory
 from tiles.store import Layer, Scene
 
 Progress = Callable[[float, str], None]
@@ -45,6 +47,14 @@ FIT_WINDOWS = 64
 
 def _no_progress(fraction: float, message: str) -> None:
     pass
+
+
+def _tune_for_blocks() -> None:
+    """Blocks run in parallel on our own threads: OpenCV's thread pool on top of them
+    oversubscribes the cores (measured 70 → 58 ms per block with it off), and freed block
+    temporaries are kept for reuse (`tiles.memory`). Both are process-wide settings."""
+    cv2.setNumThreads(1)
+    retain_freed_memory()
 
 
 def feature_layer_name(featureset_id: str) -> str:
@@ -117,6 +127,7 @@ def fit_feature_set(
     The subsample: `FIT_WINDOWS` windows of `FIT_WINDOW` px at seeded positions, then
     `params.mixture_samples` valid pixels drawn (seeded) from them.
     """
+    _tune_for_blocks()
     params = params or FeatureParams()
     inputs = scene_inputs(scene)
     if not any(k in inputs for k in ("image", "bw")):
@@ -159,10 +170,18 @@ def _block_stack(
     rows = slice(halo, halo + int(core.height))
     cols = slice(halo, halo + int(core.width))
     stack = feature_stack(raw[:, rows, cols], featureset)
-    stack *= np.float32(1.0 / FEATURE_SCALE)
-    stored = np.rint(stack, out=stack).astype(np.int8)
-    stored[:, ~block.valid[rows, cols]] = FEATURE_NODATA
+    stored = _quantise(stack)
+    valid = block.valid[rows, cols]
+    if not valid.all():
+        stored[:, ~valid] = FEATURE_NODATA
     return stored
+
+
+def _quantise(stack: np.ndarray) -> np.ndarray:
+    """Stack (k, rows, cols) float32 in [-1, 1] → int8 steps of `FEATURE_SCALE`, rounded half
+    to even (as np.rint), in one saturating OpenCV pass."""
+    flat = stack.reshape(-1, stack.shape[-1])
+    return cv2.multiply(flat, 1.0 / FEATURE_SCALE, dtype=cv2.CV_8S).reshape(stack.shape)
 
 
 def _bounded_map(pool: ThreadPoolExecutor, fn: Callable, items: list, in_flight: int) -> Iterator:
@@ -193,6 +212,7 @@ def compute_features(
             f"feature set {featureset.id} needs layers {', '.join(featureset.inputs)}; "
             f"scene {scene.name!r} has {', '.join(scene_inputs(scene))}"
         )
+    _tune_for_blocks()
     grid = scene.grid
     halo = featureset.params.halo_px(grid.resolution)
     blocks = list(grid.blocks(COG_BLOCK, halo))
