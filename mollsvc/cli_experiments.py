@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from mollsvc.plots import png_figure
-from mollsvc.service.missions import Hyperparameters, MissionService
+from mollsvc.service.missions import Hyperparameters, MissionService, shift_cells
 from mollsvc.service.scenes import ingest, register_sample_scene
 from mollsvc.sim.courses import draw_courses
 from mollsvc.sim.table1 import format_table, plot_course, run_table1, summary, write_report
@@ -233,59 +233,102 @@ def _cmd_learning_curve(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_alignment(args: argparse.Namespace) -> int:
+def _aligned_drive(args, service: MissionService, name: str, world, shift) -> dict:
+    """Drive MOLL on `world` misregistered by `shift` (east, north m), search the shift,
+    apply it: the search result with the log-scale error on unsensed cells before and after,
+    and the evidence surface as PNG bytes."""
     from rasterio.windows import Window
 
     from mollsvc.costs import to_log_cost
     from mollsvc.service.alignment import align_mission, result_json, surface_png
-    from mollsvc.sim import learning_curve as lc
     from mollsvc.sim.world import misregistered
 
-    service = _service(args)
-    name, imagery_world, _ = _scene(args, service)
-    shift = (-args.west, args.north)
-    world = misregistered(imagery_world, shift)  # what the vehicle meets on the ground
+    world = misregistered(world, shift)  # what the vehicle meets on the ground
     curve, mission = _drive_moll(args, service, name, world)
     grid = world.grid
     truth = to_log_cost(world.cost)
     unsensed = ~curve.sensed
 
-    def prior_mae() -> float:
+    def prior_errors() -> dict:
         p = service.predict(mission, Window(0, 0, grid.width, grid.height))
-        return lc.mae(p.mu.astype(np.float64), truth, unsensed)
+        error = np.abs(p.mu.astype(np.float64) - truth)[unsensed & np.isfinite(p.mu)]
+        return {"mean": float(error.mean()), "median": float(np.median(error))}
 
-    before = prior_mae()
+    before = prior_errors()
     result, base = align_mission(service, mission)
     found = result_json(result, base)
     service.apply_offset(mission, *found["best_offset_m"])
-    after = prior_mae()
-    out = _out(args)
-    step = result.grid.step_m
-    error = np.subtract(found["best_offset_on_grid_m"], shift)
+    after = prior_errors()
     report = {
-        "scene": name,
+        "mission": mission,
         "imposed_offset_m": list(shift),
         **found,
-        "grid_error_m": error.round(4).tolist(),
+        "mae_before": before["mean"],
+        "mae_after": after["mean"],
+        "median_error_before": before["median"],
+        "median_error_after": after["median"],
+    }
+    return report, surface_png(result, base)
+
+
+def _cmd_alignment(args: argparse.Namespace) -> int:
+    """The imposed shift is judged against what the same search finds with none imposed
+    (the control): real label rasters sit a fraction of a metre off their imagery, so the
+    vehicle-frame truth is the imposed shift plus that inherent offset."""
+    service = _service(args)
+    name, imagery_world, _ = _scene(args, service)
+    shift = (-args.west, args.north)
+    shifted, png = _aligned_drive(args, service, name, imagery_world, shift)
+    control = None
+    if args.control:
+        control, _ = _aligned_drive(args, service, name, imagery_world, (0.0, 0.0))
+    step = shifted["grid"]["step_m"]
+    # the world moves by whole cells: the shift actually imposed
+    d_row, d_col = shift_cells(*shift, imagery_world.grid.resolution)
+    imposed = np.array([d_col, -d_row]) * imagery_world.grid.resolution
+    inherent = np.asarray(control["best_offset_m"] if control else (0.0, 0.0))
+    error = np.subtract(shifted["best_offset_m"], imposed + inherent)
+    out = _out(args)
+    report = {
+        "scene": name,
+        "driving_s_per_run": args.minutes * 60,
+        **shifted,
+        "imposed_on_cells_m": imposed.tolist(),
+        "inherent_offset_m": inherent.round(4).tolist(),
+        "error_m": error.round(4).tolist(),
+        "error_vs_imposed_only_m": np.subtract(shifted["best_offset_m"], imposed).round(4).tolist(),
         "within_one_step": bool(np.all(np.abs(error) <= step)),
-        "mae_before": before,
-        "mae_after": after,
-        "mission": mission,
-        "driving_s": curve.times_s[-1] if curve.times_s else 0.0,
+        "control": control,
     }
     (out / f"{name}-alignment.json").write_text(json.dumps(report, indent=1))
-    (out / f"{name}-alignment.png").write_bytes(surface_png(result, base))
+    (out / f"{name}-alignment.png").write_bytes(png)
     if args.json:
         json.dump(report, sys.stdout, indent=1)
         print()
         return 0
-    e, n = found["best_offset_m"]
-    print(f"alignment on {name}: imposed east {shift[0]:+.2f} m, north {shift[1]:+.2f} m")
+    e, n = shifted["best_offset_m"]
     print(
-        f"  found east {e:+.2f} m, north {n:+.2f} m (grid error {error.tolist()} m, step {step} m)"
+        f"alignment on {name}: imposed east {imposed[0]:+.2f} m, north {imposed[1]:+.2f} m "
+        "(whole cells)"
     )
-    print(f"  gain over zero shift {found['gain_nats']:.1f} nats, {found['n_examples']} examples")
-    print(f"  log-scale MAE on unsensed cells: {before:.3f} before, {after:.3f} after applying")
+    if control:
+        print(
+            f"  control (nothing imposed) found east {inherent[0]:+.2f} m, "
+            f"north {inherent[1]:+.2f} m: the labels' own offset from the imagery"
+        )
+    print(
+        f"  found east {e:+.2f} m, north {n:+.2f} m: error {error.round(2).tolist()} m "
+        f"against imposed + control (step {step} m, within one step: "
+        f"{report['within_one_step']})"
+    )
+    print(
+        f"  gain over zero shift {shifted['gain_nats']:.1f} nats, {shifted['n_examples']} examples"
+    )
+    print(
+        f"  log-scale error on unsensed cells, mean / median: {shifted['mae_before']:.3f} / "
+        f"{shifted['median_error_before']:.3f} before, {shifted['mae_after']:.3f} / "
+        f"{shifted['median_error_after']:.3f} after applying"
+    )
     print(f"results: {out}/{name}-alignment.json, .png")
     return 0
 
@@ -424,7 +467,13 @@ def add_experiment_commands(
     _scene_options(p)
     p.add_argument("--west", type=float, default=3.85, help="imposed shift west (m)")
     p.add_argument("--north", type=float, default=4.9, help="imposed shift north (m)")
-    p.add_argument("--minutes", type=float, default=5.0, help="driving time before the search")
+    p.add_argument("--minutes", type=float, default=8.0, help="driving time before the search")
+    p.add_argument(
+        "--control",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also drive with no shift imposed, to measure the labels' own offset",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--min-distance", type=float, default=150.0, help="course length ≥ (m)")
     p.add_argument("--out", default="experiments", help="folder for JSON and plots")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 from PIL import Image
 
@@ -63,18 +64,25 @@ def test_learning_curve_with_a_hand_trained_baseline_from_another_scene(
     assert "MOLL" in capsys.readouterr().out
 
 
-def test_alignment_experiment_reports_the_search_and_the_mae_change(tmp_path, capsys):
+def test_alignment_experiment_reports_the_search_against_a_control_and_the_error_change(
+    tmp_path, capsys
+):
     out = tmp_path / "out"
     argv = ["experiment", "alignment", "--data-dir", str(tmp_path / "data"), "--out", str(out)]
     assert main([*argv, "--minutes", "1", "--min-distance", "100"]) == 0
     report = json.loads((out / "dubai-sample-alignment.json").read_text())
     assert report["imposed_offset_m"] == [-3.85, 4.9]
+    assert report["imposed_on_cells_m"] == [-4.0, 5.0]  # whole 0.5 m cells
     assert len(report["best_offset_m"]) == 2 and report["n_examples"] > 1000
+    expected = np.add(report["imposed_on_cells_m"], report["control"]["best_offset_m"])
+    np.testing.assert_allclose(report["error_m"], np.subtract(report["best_offset_m"], expected))
     assert report["mae_before"] > 0 and report["mae_after"] > 0
-    assert isinstance(report["within_one_step"], bool)
+    assert report["median_error_before"] > 0 and report["median_error_after"] > 0
+    assert report["within_one_step"] == bool(np.all(np.abs(report["error_m"]) <= 0.5))
     with Image.open(out / "dubai-sample-alignment.png") as image:
         assert image.format == "PNG"
-    assert "MAE on unsensed cells" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "control (nothing imposed)" in printed and "error on unsensed cells" in printed
 
 
 def test_feature_selection_experiment_compares_full_and_ard_subset(tmp_path, capsys):
