@@ -241,6 +241,7 @@ def _aligned_drive(args, service: MissionService, name: str, world, shift) -> di
 
     from mollsvc.costs import to_log_cost
     from mollsvc.service.alignment import align_mission, result_json, surface_png
+    from mollsvc.sim import learning_curve as lc
     from mollsvc.sim.world import misregistered
 
     world = misregistered(world, shift)  # what the vehicle meets on the ground
@@ -251,7 +252,7 @@ def _aligned_drive(args, service: MissionService, name: str, world, shift) -> di
 
     def prior_errors() -> dict:
         p = service.predict(mission, Window(0, 0, grid.width, grid.height))
-        error = np.abs(p.mu.astype(np.float64) - truth)[unsensed & np.isfinite(p.mu)]
+        error = lc.log_errors(p.mu.astype(np.float64), truth, unsensed)
         return {"mean": float(error.mean()), "median": float(np.median(error))}
 
     before = prior_errors()

@@ -96,3 +96,15 @@ def test_feature_selection_experiment_compares_full_and_ard_subset(tmp_path, cap
     with Image.open(out / "dubai-sample-feature-selection.png") as image:
         assert image.format == "PNG"
     assert "MAE on unsensed cells" in capsys.readouterr().out
+
+
+def test_prior_maps_are_scored_as_served_clipped_to_the_cost_range():
+    from mollsvc.costs import LOG_COST_MAX, LOG_COST_MIN
+    from mollsvc.sim.learning_curve import log_errors, mae
+
+    truth = np.array([LOG_COST_MAX, LOG_COST_MIN, 3.0, 3.0])
+    predicted = np.array([LOG_COST_MAX + 9.0, LOG_COST_MIN - 2.0, 4.5, np.nan])
+    where = np.array([True, True, True, True])
+    np.testing.assert_allclose(log_errors(predicted, truth, where), [0.0, 0.0, 1.5])
+    assert mae(predicted, truth, where) == 0.5
+    assert np.isnan(mae(predicted, truth, np.zeros(4, bool)))

@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 from rasterio.windows import Window
 
-from mollsvc.costs import to_log_cost
+from mollsvc.costs import LOG_COST_MAX, LOG_COST_MIN, to_log_cost
 from mollsvc.learning import SufficientStats
 from mollsvc.plots import png_figure
 from mollsvc.service.features import feature_layer_name
@@ -102,9 +102,18 @@ def oracle_log_cost(
     return out.reshape(features.shape[:2])
 
 
-def mae(predicted: NDArray, truth: NDArray, where: NDArray[np.bool_]) -> float:
+def log_errors(predicted: NDArray, truth: NDArray, where: NDArray[np.bool_]) -> NDArray:
+    """|predicted − truth| (ln cost) on `where` cells with a prediction. Predictions are
+    scored as served: clipped to the cost range [16, 65535] (a linear map can predict
+    ln costs far outside it where it extrapolates; the map it serves cannot)."""
     ok = where & np.isfinite(predicted)
-    return float(np.mean(np.abs(predicted[ok] - truth[ok]))) if ok.any() else float("nan")
+    served = np.clip(predicted[ok], LOG_COST_MIN, LOG_COST_MAX)
+    return np.abs(served - truth[ok])
+
+
+def mae(predicted: NDArray, truth: NDArray, where: NDArray[np.bool_]) -> float:
+    errors = log_errors(predicted, truth, where)
+    return float(errors.mean()) if errors.size else float("nan")
 
 
 def moll_curve(
