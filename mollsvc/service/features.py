@@ -3,7 +3,7 @@
 Memory depends on the block size and the cache budget, not on the scene size: each block
 is read with a halo of context (real pixels inside the scene, reflected ones outside), its
 features computed exactly, the halo cropped, and the core written. Two threads compute
-blocks (FFT, OpenCV and BLAS release the GIL) while the caller's thread writes.
+blocks (OpenCV and the numba kernels release the GIL) while the caller's thread writes.
 """
 
 from __future__ import annotations
