@@ -6,6 +6,7 @@ import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
+import anyio
 import anyio.to_thread
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
@@ -66,6 +67,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.jobs = queue
     app.state.metrics = metrics
     app.state.tiles = tile_service
+    app.state.ingest_limiter = anyio.CapacityLimiter(settings.ingest_threads)
     for router in (
         health.router,
         scenes.router,

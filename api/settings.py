@@ -42,6 +42,9 @@ class Settings(WorkerSettings):
     # threads serving blocking requests (each thread grows its own malloc arena: fewer
     # threads keep memory flat; 2 cores are busy with far fewer than the default 40)
     request_threads: int = 8
+    # threads parsing and ingesting sample batches, apart from those above: batches wait
+    # there for their group commit, so one per vehicle sending at once
+    ingest_threads: int = 16
     zenoh: bool = False
     zenoh_listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     zenoh_connect: list[str] = Field(default_factory=list)

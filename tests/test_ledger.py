@@ -11,6 +11,7 @@ scene's feature COG.
 from __future__ import annotations
 
 import math
+import threading
 
 import numpy as np
 import pytest
@@ -31,6 +32,7 @@ from missions_helpers import (
 )
 from pyproj import Transformer
 
+from mollsvc.errors import MissionNotFound
 from mollsvc.ledger import CellExamples, LedgerPolicy, merge
 from mollsvc.service.missions import MissionService, SampleBatch
 from mollsvc.store import MissionStore
@@ -442,3 +444,48 @@ def test_verify_confirms_the_stored_statistics_and_repairs_tampered_ones(
     assert repaired.version == version + 1
     expected = reference_examples(grid, log, HYPER.max_range_m, HYPER.range_bucket_m)
     assert_stats_close(repaired.stats, reference_from_ledger(features, expected), DECODE_RTOL)
+
+
+def test_batches_sent_from_many_threads_at_once_end_as_the_same_batches_sent_in_turn(
+    service, mission_scene, grid, features
+):
+    """Four vehicles' missions fed by four threads at once (group commit: batches share
+    transactions) end with the ledger rule's examples of each mission's own log, every batch
+    applied once; a batch for an unknown mission, sent among them, fails alone."""
+    _, scene = mission_scene
+    missions = [service.create_mission(scene.name, HYPER).id for _ in range(4)]
+    logs = [random_log(grid, 2400, seed=60 + i) for i in range(4)]
+    errors: list[BaseException] = []
+    unknown: list[BaseException] = []
+    start = threading.Barrier(5)
+
+    def send(mission: str, log: Samples) -> None:
+        start.wait()
+        try:
+            for b in log.batches([300] * 8, mission):
+                service.ingest(mission, b)
+        except BaseException as exc:  # reported by the assertion below
+            errors.append(exc)
+
+    def send_unknown() -> None:
+        start.wait()
+        try:
+            service.ingest("m000000000000", logs[0].take(slice(0, 50)).batch("nobody"))
+        except MissionNotFound as exc:
+            unknown.append(exc)
+
+    threads = [threading.Thread(target=send, args=ml) for ml in zip(missions, logs, strict=True)]
+    threads.append(threading.Thread(target=send_unknown))
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == [] and len(unknown) == 1
+    fresh = MissionService(SceneStore(mission_scene[0]), MissionStore(service.missions.url))
+    for mission, log in zip(missions, logs, strict=True):
+        expected = reference_examples(grid, log, HYPER.max_range_m, HYPER.range_bucket_m)
+        record = fresh.missions.get(mission)
+        assert record.n_batches == 8 and record.n_samples == 2400
+        assert fresh.missions.batch_ids(mission) == {f"{mission}-{i}" for i in range(8)}
+        assert_stats_close(record.stats, reference_from_ledger(features, expected), DECODE_RTOL)
+        assert fresh.verify(mission)

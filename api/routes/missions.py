@@ -7,9 +7,9 @@ import tempfile
 from pathlib import Path
 from typing import Annotated, Literal
 
+import anyio.to_thread
 import numpy as np
 from fastapi import APIRouter, Depends, Query, Request
-from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, JSONResponse, Response
 from pydantic import BaseModel, Field
 from rasterio.windows import Window
@@ -20,7 +20,7 @@ from api.deps import MetricsDep, ServiceDep, SettingsDep
 from api.errors import ERROR_RESPONSES
 from api.patches import NPY_MEDIA, encode_patch
 from mollsvc.errors import InvalidSamples
-from mollsvc.service.missions import Hyperparameters, SampleBatch
+from mollsvc.service.missions import Hyperparameters, IngestResult, SampleBatch
 from mollsvc.service.predictions import write_prediction_tif
 
 router = APIRouter(tags=["missions"], responses=ERROR_RESPONSES)
@@ -115,8 +115,29 @@ async def post_samples(
     batch_id; returns the ledger counts and the new model version."""
     body = await request.body()
     kind = request.headers.get("content-type", "").split(";")[0].strip()
+    if kind not in (NPY_MEDIA, "application/json", ""):
+        return JSONResponse(
+            {"detail": f"unsupported content type {kind!r}; send application/json or {NPY_MEDIA}"},
+            status_code=415,
+        )
+
+    def ingest() -> IngestResult:
+        return service.ingest(mission, _batch(body, kind, request.query_params))
+
+    # parsing and ingest on their own threads: a batch waiting for its commit holds neither
+    # the event loop nor one of the threads that serve patches and tiles
+    result = await anyio.to_thread.run_sync(ingest, limiter=request.app.state.ingest_limiter)
+    if not result.duplicate:
+        metrics.samples.labels(mission).inc(result.received)
+    metrics.model_version.labels(mission).set(result.model_version)
+    return result.to_dict()
+
+
+def _batch(body: bytes, kind: str, query) -> SampleBatch:
+    """The batch of a request body: JSON (`SamplesIn`), or an .npy (n, 4) array with the
+    batch id, CRS and vehicle position in the query."""
     if kind == NPY_MEDIA:
-        batch_id = request.query_params.get("batch_id")
+        batch_id = query.get("batch_id")
         if not batch_id:
             raise InvalidSamples("the binary form needs ?batch_id=… in the query")
         try:
@@ -129,28 +150,15 @@ async def post_samples(
             raise InvalidSamples(f"need an (n, 4) numeric array, got {rows.shape} {rows.dtype}")
         if len(rows) > MAX_SAMPLES:
             raise InvalidSamples(f"{len(rows)} samples; at most {MAX_SAMPLES} per batch")
-        batch = SampleBatch.from_rows(
-            batch_id, rows, request.query_params.get("crs"), _vehicle(request.query_params)
-        )
-    elif kind in ("application/json", ""):
-        try:
-            parsed = SamplesIn.model_validate_json(body)
-        except ValueError as exc:
-            raise InvalidSamples(_first_error(exc)) from None
-        vehicle = (parsed.vehicle.x, parsed.vehicle.y) if parsed.vehicle else None
-        batch = SampleBatch.from_rows(
-            parsed.batch_id, parsed.samples or np.empty((0, 4)), parsed.crs, vehicle
-        )
-    else:
-        return JSONResponse(
-            {"detail": f"unsupported content type {kind!r}; send application/json or {NPY_MEDIA}"},
-            status_code=415,
-        )
-    result = await run_in_threadpool(service.ingest, mission, batch)
-    if not result.duplicate:
-        metrics.samples.labels(mission).inc(result.received)
-    metrics.model_version.labels(mission).set(result.model_version)
-    return result.to_dict()
+        return SampleBatch.from_rows(batch_id, rows, query.get("crs"), _vehicle(query))
+    try:
+        parsed = SamplesIn.model_validate_json(body)
+    except ValueError as exc:
+        raise InvalidSamples(_first_error(exc)) from None
+    vehicle = (parsed.vehicle.x, parsed.vehicle.y) if parsed.vehicle else None
+    return SampleBatch.from_rows(
+        parsed.batch_id, parsed.samples or np.empty((0, 4)), parsed.crs, vehicle
+    )
 
 
 def _vehicle(query) -> tuple[float, float] | None:

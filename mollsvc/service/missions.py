@@ -26,7 +26,7 @@ from mollsvc.learning import ARDResult, BayesianLinearModel, Posterior, Sufficie
 from mollsvc.ledger import CellExamples, LedgerPolicy, merge
 from mollsvc.service.features import feature_layer_name
 from mollsvc.service.scenes import FeatureSetRegistry
-from mollsvc.store import MissionRecord, MissionStore
+from mollsvc.store import MissionRecord, MissionStore, MissionTransaction
 from tiles.cache import DEFAULT_CACHE_BYTES, BlockCache
 from tiles.grid import transform_xy
 from tiles.store import Scene, SceneStore
@@ -257,6 +257,11 @@ class MissionService:
         with self._lock:
             self._records.pop(mission_id, None)
 
+    def _remember(self, record: MissionRecord) -> None:
+        """Take a record this service has just committed as current."""
+        with self._lock:
+            self._records[record.id] = (record, time.monotonic())
+
     def hyper(self, record: MissionRecord) -> Hyperparameters:
         return Hyperparameters.from_dict(record.params)
 
@@ -357,8 +362,9 @@ class MissionService:
     # --- ingest ---------------------------------------------------------------------------
 
     def ingest(self, mission_id: str, batch: SampleBatch) -> IngestResult:
-        """Apply a batch in one transaction; a batch id seen before changes nothing and
-        returns the counts it had (with `duplicate` set)."""
+        """Apply a batch in one transaction (shared with batches other threads send at the
+        same time: `MissionStore.apply`), returning once it is committed; a batch id seen
+        before changes nothing and returns the counts it had (with `duplicate` set)."""
         if not batch.batch_id or len(batch.batch_id) > 128:
             raise InvalidSamples("batch_id must be a non-empty string of at most 128 characters")
         n = len(batch.x)
@@ -406,43 +412,45 @@ class MissionService:
         ignored_range = int((finite & good_cost & inside & ~in_range).sum())
         log_cost = to_log_cost(batch.cost[usable])
         buckets = policy.bucket(batch.range_m[usable])
+        # features are read before the write transaction (off the writer's critical path),
+        # and again inside it only if the mission's offset changed meanwhile
+        features = self._batch_features(scene, record, cells)
 
-        with self.missions.transaction(mission_id) as txn:
+        def apply(txn: MissionTransaction) -> tuple[IngestResult, MissionRecord]:
             previous = txn.applied_batch(batch.batch_id)
             if previous is not None:
-                return IngestResult(**{**previous, "duplicate": True})
-            record = txn.record
-            X, has_features = self.cell_features(
-                scene,
-                record.featureset_id,
-                cells,
-                (record.offset_x, record.offset_y),
-                self.bands(record),
+                return IngestResult(**{**previous, "duplicate": True}), txn.record
+            current = txn.record
+            X, has_features = (
+                features
+                if _same_features(current, record)
+                else self._batch_features(scene, current, cells)
             )
             # cells whose imagery (under the offset) has no features cannot be learned
-            rejected["outside_scene"] += int((~has_features).sum())
-            cells, log_cost, buckets = (
+            skipped = dict(rejected)
+            skipped["outside_scene"] += int((~has_features).sum())
+            kept, y, kept_buckets = (
                 cells[has_features],
                 log_cost[has_features],
                 buckets[has_features],
             )
-            feature_of = dict(zip(cells.tolist(), X[has_features], strict=True))
-            update = merge(txn.ledger_rows(cells), cells, buckets, log_cost)
-            stats = record.stats.copy()
+            X = X[has_features]
+            update = merge(txn.ledger_rows(kept), kept, kept_buckets, y)
+            stats = current.stats.copy()
             if len(update.unlearn):
-                stats.unlearn(_rows_features(feature_of, update.unlearn), update.unlearn.y)
+                stats.unlearn(_rows_features(kept, X, update.unlearn), update.unlearn.y)
             if len(update.learn):
-                stats.learn(_rows_features(feature_of, update.learn), update.learn.y)
+                stats.learn(_rows_features(kept, X, update.learn), update.learn.y)
             changed = len(update.learn) > 0
-            version = record.version + 1 if changed else record.version
+            version = current.version + 1 if changed else current.version
             txn.write_rows(update.learn)
             result = IngestResult(
                 batch_id=batch.batch_id,
                 duplicate=False,
                 received=n,
-                accepted=len(cells),
+                accepted=len(kept),
                 ignored_range=ignored_range,
-                rejected=rejected,
+                rejected=skipped,
                 new_cells=update.new_cells,
                 replaced=update.replaced,
                 averaged=update.averaged,
@@ -452,15 +460,30 @@ class MissionService:
             )
             txn.record_batch(batch.batch_id, version, result.to_dict(), vehicle)
             txn.save(
-                record.evolve(
+                current.evolve(
                     stats=stats,
                     version=version,
-                    n_batches=record.n_batches + 1,
-                    n_samples=record.n_samples + n,
+                    n_batches=current.n_batches + 1,
+                    n_samples=current.n_samples + n,
                 )
             )
-        self._forget(mission_id)
+            return result, txn.record
+
+        result, saved = self.missions.apply(mission_id, apply)
+        self._remember(saved)
         return result
+
+    def _batch_features(
+        self, scene: Scene, record: MissionRecord, cells: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Features (m, k) and validity (m,) of vehicle-frame cells under the mission's offset."""
+        return self.cell_features(
+            scene,
+            record.featureset_id,
+            cells,
+            (record.offset_x, record.offset_y),
+            self.bands(record),
+        )
 
     # --- prediction -----------------------------------------------------------------------
 
@@ -664,8 +687,22 @@ def predict_window(
     return Prediction(window, cost, sigma, valid & (sigma < confidence_sigma), version, mu)
 
 
-def _rows_features(feature_of: dict, rows: CellExamples) -> np.ndarray:
-    return np.stack([feature_of[int(c)] for c in rows.cells])
+def _rows_features(cells: np.ndarray, X: np.ndarray, rows: CellExamples) -> np.ndarray:
+    """Features (m, k) of ledger `rows`, whose cells are among `cells` (n,) with features
+    X (n, k) (a cell listed twice has the same features both times)."""
+    order = np.argsort(cells, kind="stable")
+    at = np.searchsorted(cells[order], rows.cells)
+    return X[order[at]]
+
+
+def _same_features(a: MissionRecord, b: MissionRecord) -> bool:
+    """Whether two states of a mission read the same features for a cell."""
+    return (a.featureset_id, a.offset_x, a.offset_y, a.params) == (
+        b.featureset_id,
+        b.offset_x,
+        b.offset_y,
+        b.params,
+    )
 
 
 def _stats_close(a: SufficientStats, b: SufficientStats) -> bool:

@@ -1,9 +1,11 @@
 """The mission store: missions, their ledgers, applied batches and snapshots, in one database.
 
-A batch is applied in one transaction that locks its mission row (SQLite: BEGIN IMMEDIATE;
+A batch is applied in a transaction that locks its mission row (SQLite: BEGIN IMMEDIATE;
 PostgreSQL: SELECT … FOR UPDATE), so concurrent writers serialise per mission and a crash
 at any point leaves exactly the committed (acknowledged) batches applied. SQLite runs in
-WAL mode with synchronous=FULL: a commit is on disk before it is acknowledged.
+WAL mode with synchronous=FULL: a commit is on disk before it is acknowledged. Batches
+written from concurrent threads share transactions (`apply`, group commit): one commit
+(one fsync) for all the batches queued while the previous one committed.
 """
 
 from __future__ import annotations
@@ -12,11 +14,12 @@ import contextlib
 import io
 import json
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 from sqlalchemy import (
@@ -37,8 +40,12 @@ from mollsvc.errors import MissionNotFound, SnapshotNotFound
 from mollsvc.learning import SufficientStats
 from mollsvc.ledger import CellExamples
 from mollsvc.store import schema
+from mollsvc.store.group_commit import GroupCommit, Job
 
 IN_CHUNK = 500
+# batches at most in one group-committed transaction
+MAX_GROUP = 32
+T = TypeVar("T")
 
 
 def now() -> str:
@@ -147,7 +154,12 @@ class MissionTransaction:
                 "WHERE mission_id = ? AND cell IN (SELECT value FROM json_each(?))"
             )
             params = (self.record.id, json.dumps(unique))
-        return _examples(self.conn.exec_driver_sql(sql, params).all())
+        cursor = self.conn.connection.cursor()  # the DB-API cursor: no per-row wrapping
+        try:
+            cursor.execute(sql, params)
+            return _examples(cursor.fetchall())
+        finally:
+            cursor.close()
 
     def write_rows(self, rows: CellExamples) -> None:
         """Insert or replace ledger rows (one statement)."""
@@ -205,7 +217,8 @@ class MissionTransaction:
 
     def save(self, record: MissionRecord) -> None:
         """Store the mission's new state (statistics, offset, version, …)."""
-        values = _values(record.evolve(updated_at=now()))
+        record = record.evolve(updated_at=now())
+        values = _values(record)
         values.pop("id")
         self.conn.execute(
             update(schema.missions).where(schema.missions.c.id == record.id).values(**values)
@@ -219,10 +232,15 @@ class MissionStore:
     def __init__(self, url: str) -> None:
         self.url = url
         self.engine = engine_for(url)
-        # SQLite has one writer: queue this process's writers on a lock instead of letting
-        # them poll SQLite's busy handler (unfair: seconds-long waits under load);
-        # PostgreSQL locks per mission row, so its writers go straight in
-        self._writer = threading.Lock() if url.startswith("sqlite") else contextlib.nullcontext()
+        self._group = GroupCommit(self._run_group, MAX_GROUP)
+        # SQLite has one writer: queue this process's transactions behind the groups instead
+        # of letting them poll SQLite's busy handler (unfair: seconds-long waits under load);
+        # PostgreSQL locks per mission row, so its transactions go straight in
+        self._sqlite = url.startswith("sqlite")
+        # the last committed record of each mission this process wrote: a transaction whose
+        # row has the same (version, updated_at) takes it instead of decoding the row again
+        self._latest: dict[str, MissionRecord] = {}
+        self._latest_lock = threading.Lock()
         schema.metadata.create_all(self.engine)
         _add_missing_columns(self.engine)
 
@@ -270,17 +288,64 @@ class MissionStore:
     def transaction(self, mission_id: str) -> Iterator[MissionTransaction]:
         """A transaction holding the mission's lock; commits when the block succeeds."""
         with (
-            self._writer,
+            self._group.exclusive() if self._sqlite else contextlib.nullcontext(),
             self.engine.connect().execution_options(write_lock=True) as conn,
             conn.begin(),
         ):
-            query = select(schema.missions).where(schema.missions.c.id == mission_id)
-            if conn.dialect.name == "postgresql":
-                query = query.with_for_update()
-            row = conn.execute(query).first()
-            if row is None:
-                raise MissionNotFound(f"no mission {mission_id!r}")
-            yield MissionTransaction(conn, _record(row))
+            txn = self._locked(conn, mission_id, self._known(mission_id))
+            yield txn
+        self._remember([txn.record])
+
+    def apply(self, mission_id: str, work: Callable[[MissionTransaction], T]) -> T:
+        """`work(txn)` in a transaction holding the mission's lock; returns its result once
+        committed (durable). Calls from concurrent threads share one transaction and one
+        commit (group commit, in the order they came, grouped by mission); a `work` that
+        raises is rolled back alone (a savepoint) and its caller gets the error."""
+        return self._group.run(mission_id, work)
+
+    def _run_group(self, jobs: list[Job]) -> None:
+        records: dict[str, MissionRecord] = {}
+        with (
+            self.engine.connect().execution_options(write_lock=True) as conn,
+            conn.begin(),
+        ):
+            for job in jobs:
+                savepoint = conn.begin_nested()
+                try:
+                    txn = self._locked(conn, job.key, records.get(job.key) or self._known(job.key))
+                    job.result = job.work(txn)
+                except Exception as exc:
+                    savepoint.rollback()
+                    job.error = exc
+                else:
+                    savepoint.commit()
+                    records[job.key] = txn.record
+        self._remember(list(records.values()))
+
+    def _known(self, mission_id: str) -> MissionRecord | None:
+        with self._latest_lock:
+            return self._latest.get(mission_id)
+
+    def _remember(self, records: list[MissionRecord]) -> None:
+        """Keep the records of a committed transaction."""
+        with self._latest_lock:
+            self._latest.update((r.id, r) for r in records)
+
+    def _locked(
+        self, conn: Connection, mission_id: str, known: MissionRecord | None
+    ) -> MissionTransaction:
+        """The mission's row locked in `conn`'s transaction; `known` when it is that row."""
+        t = schema.missions.c
+        query = select(t.version, t.updated_at).where(t.id == mission_id)
+        if conn.dialect.name == "postgresql":
+            query = query.with_for_update()
+        stamp = conn.execute(query).first()
+        if stamp is None:
+            raise MissionNotFound(f"no mission {mission_id!r}")
+        if known is None or (known.version, known.updated_at) != tuple(stamp):
+            row = conn.execute(select(schema.missions).where(t.id == mission_id)).first()
+            known = _record(row)
+        return MissionTransaction(conn, known)
 
     def all_rows(self, mission_id: str) -> CellExamples:
         """Every ledger row of a mission, by cell."""
