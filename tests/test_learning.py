@@ -349,6 +349,28 @@ def test_predict_keeps_raster_shape_and_mean_only_matches():
     np.testing.assert_allclose(model.predict(raster, return_std=False), mu, rtol=1e-5, atol=1e-6)
 
 
+def test_prediction_on_stored_int8_features_equals_the_dense_formula_on_decoded_ones():
+    """Band-major int8 features with a per-band scale and offset (a feature COG's form, over
+    more cells than one block of the computation) predict what the dense formula gives on
+    the decoded values."""
+    X, y, _ = make_data(300, 6, seed=56)
+    model = BayesianLinearModel(6, alpha=np.geomspace(0.2, 5, 6), sigma_l=0.4, sigma_g=0.25)
+    model.learn(X[:30], y[:30])
+    rng = np.random.default_rng(57)
+    stored = rng.integers(-127, 128, (6, 91, 101)).astype(np.int8)
+    scale, offset = rng.uniform(0.005, 0.02, 6), rng.uniform(-0.5, 0.5, 6)
+    Q = (stored.reshape(6, -1).T * scale + offset).astype(np.float64)
+    V = np.linalg.inv(np.diag(model.prior_precision()) + X[:30].T @ X[:30] / model.noise_var)
+    beta = V @ X[:30].T @ y[:30] / model.noise_var
+    mu, sd = model.predict_stored(stored, scale, offset)
+    assert mu.shape == sd.shape == (91, 101) and mu.dtype == np.float32
+    np.testing.assert_allclose(mu.ravel(), Q @ beta, rtol=2e-6, atol=2e-5)
+    dense_sd = np.sqrt(0.4**2 + np.einsum("ij,jk,ik->i", Q, V, Q))
+    np.testing.assert_allclose(sd.ravel(), dense_sd, rtol=2e-6)
+    mean_only = model.predict_stored(stored, scale, offset, return_std=False)
+    np.testing.assert_allclose(mean_only, mu, rtol=1e-6, atol=1e-6)
+
+
 def test_fuse_is_the_normalised_product_of_the_two_gaussians():
     rng = np.random.default_rng(55)
     mu, var_p = rng.normal(4, 1, 6), rng.uniform(0.05, 2, 6)

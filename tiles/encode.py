@@ -1,9 +1,10 @@
 """Tile encoders: PNG (RGBA and palette), float16 NPY and GeoTIFF, mostly off the GIL.
 
 The bulk of each encoder runs in code that releases the GIL, so threads encoding tiles run
-in parallel: OpenCV (`cv2.merge`, `cv2.imencode`) for RGBA PNG, zlib (which releases it
-while deflating and checksumming) for palette PNG, numpy casts for NPY, GDAL for GeoTIFF.
-Masks are (rows, cols) bool, True where there is no data.
+in parallel: OpenCV (`cv2.merge`) and numpy (the PNG row filter) for RGBA pixels, ISA-L's
+deflate (`isal_zlib`, ~4× zlib's speed at level 1, and it releases the GIL) for every PNG,
+zlib's checksum, numpy casts for NPY, GDAL for GeoTIFF. Masks are (rows, cols) bool, True
+where there is no data.
 """
 
 from __future__ import annotations
@@ -17,41 +18,52 @@ from functools import lru_cache
 import cv2
 import numpy as np
 from affine import Affine
+from isal import isal_zlib
 from rasterio.crs import CRS
 from rasterio.io import MemoryFile
 
 from tiles import colormaps
 
-# deflate level of tile PNGs: fast, a little larger than the default (6)
+# ISA-L deflate level of tile PNGs (0–3): 1 is its fastest with the smaller output
 PNG_LEVEL = 1
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 def encode_png_rgba(rgb: np.ndarray, mask: np.ndarray) -> bytes:
     """RGBA PNG of uint8 `rgb` (3, rows, cols) or grey (1, rows, cols); alpha 0 (and colour
-    0) where `mask` is True, else 255."""
+    0) where `mask` is True, else 255. Rows use PNG's SUB filter (each byte minus the one a
+    pixel to its left), which deflates photographs well at a fraction of adaptive filtering."""
     if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[0] not in (1, 3):
         raise ValueError(f"PNG needs uint8 (1 or 3, rows, cols), got {rgb.dtype} {rgb.shape}")
+    _, rows, cols = rgb.shape
     alpha = np.logical_not(mask).view(np.uint8) * np.uint8(255)
     red, green, blue = (rgb[0], rgb[0], rgb[0]) if rgb.shape[0] == 1 else rgb
-    bgra = cv2.merge([blue, green, red, alpha])
-    bgra = cv2.bitwise_and(bgra, bgra, mask=alpha)
-    # the SUB filter alone: about 2× faster than adaptive filtering, tiles a few % larger
-    params = [
-        cv2.IMWRITE_PNG_COMPRESSION,
-        PNG_LEVEL,
-        cv2.IMWRITE_PNG_FILTER,
-        cv2.IMWRITE_PNG_FILTER_SUB,
-    ]
-    ok, buf = cv2.imencode(".png", bgra, params)
-    if not ok:
-        raise RuntimeError("OpenCV could not encode the PNG")
-    return buf.tobytes()
+    rgba = cv2.merge([np.ascontiguousarray(c) for c in (red, green, blue, alpha)])
+    rgba = cv2.bitwise_and(rgba, rgba, mask=alpha).reshape(rows, cols * 4)
+    raw = np.empty((rows, cols * 4 + 1), np.uint8)  # each row: filter type 1 (SUB), then bytes
+    raw[:, 0] = 1
+    raw[:, 1:5] = rgba[:, :4]
+    np.subtract(rgba[:, 4:], rgba[:, :-4], out=raw[:, 5:])  # modulo 256, as PNG defines it
+    return _png(struct.pack(">IIBBBBB", cols, rows, 8, 6, 0, 0, 0), raw)
 
 
 def _chunk(kind: bytes, payload: bytes) -> bytes:
     crc = zlib.crc32(payload, zlib.crc32(kind))
     return struct.pack(">I", len(payload)) + kind + payload + struct.pack(">I", crc)
+
+
+def _png(header: bytes, raw: np.ndarray, *chunks: tuple[bytes, bytes]) -> bytes:
+    """A PNG of an IHDR `header`, filtered rows `raw` (rows, 1 + row bytes) and any chunks
+    that go before the image data (PLTE, tRNS)."""
+    return b"".join(
+        [
+            PNG_SIGNATURE,
+            _chunk(b"IHDR", header),
+            *(_chunk(kind, payload) for kind, payload in chunks),
+            _chunk(b"IDAT", isal_zlib.compress(raw.data, PNG_LEVEL)),
+            _chunk(b"IEND", b""),
+        ]
+    )
 
 
 def encode_png_palette(indices: np.ndarray, palette: np.ndarray) -> bytes:
@@ -62,16 +74,11 @@ def encode_png_palette(indices: np.ndarray, palette: np.ndarray) -> bytes:
     rows, cols = indices.shape
     raw = np.zeros((rows, cols + 1), np.uint8)  # each row: filter type 0, then its indices
     raw[:, 1:] = indices
-    header = struct.pack(">IIBBBBB", cols, rows, 8, 3, 0, 0, 0)
-    return b"".join(
-        [
-            PNG_SIGNATURE,
-            _chunk(b"IHDR", header),
-            _chunk(b"PLTE", np.ascontiguousarray(palette[:, :3]).tobytes()),
-            _chunk(b"tRNS", np.ascontiguousarray(palette[:, 3]).tobytes()),
-            _chunk(b"IDAT", zlib.compress(raw.data, PNG_LEVEL)),
-            _chunk(b"IEND", b""),
-        ]
+    return _png(
+        struct.pack(">IIBBBBB", cols, rows, 8, 3, 0, 0, 0),
+        raw,
+        (b"PLTE", np.ascontiguousarray(palette[:, :3]).tobytes()),
+        (b"tRNS", np.ascontiguousarray(palette[:, 3]).tobytes()),
     )
 
 

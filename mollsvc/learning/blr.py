@@ -26,6 +26,8 @@ Array = NDArray[np.float64]
 
 DEFAULT_CHUNK_ROWS = 65536
 """Rows per block in `predict`: keeps temporaries at ~k·0.5 MB while BLAS stays efficient."""
+STORED_CHUNK = 8192
+"""Cells per block in `predict_stored`: the block's float32 copy and products stay in cache."""
 
 
 def _two_sum(a: Array, b: Array) -> tuple[Array, Array]:
@@ -245,6 +247,51 @@ class Posterior:
             np.sqrt(var, out=std[start:stop])
         return mean.reshape(lead), std.reshape(lead)
 
+    def predict_stored(
+        self,
+        stored: ArrayLike,
+        scale: ArrayLike,
+        offset: ArrayLike,
+        sigma_l: float,
+        return_std: bool = True,
+    ) -> NDArray[np.float32] | tuple[NDArray[np.float32], NDArray[np.float32]]:
+        """`predict` on features as a raster stores them: band-major `stored` (k, ...) of any
+        real dtype (a feature COG's int8 bands) decoding to x = stored·scale + offset, with
+        scale and offset (k,) per band.
+
+        The decode is folded into the weights, W' = diag(scale)·W and w₀ = offsetᵀ·W, so the
+        features are neither rescaled nor transposed: each block of STORED_CHUNK cells is one
+        float32 GEMM W'ᵀ @ stored. Returns μ (...) and, if return_std, σ_p (...), float32.
+        """
+        stored = np.asarray(stored)
+        k = self.mean.shape[0]
+        if stored.shape[:1] != (k,):
+            raise ValueError(f"need stored features (k={k}, ...), got shape {stored.shape}")
+        lead = stored.shape[1:]
+        flat = stored.reshape(k, -1)
+        scale = np.asarray(scale, np.float64).reshape(k)
+        offset = np.asarray(offset, np.float64).reshape(k)
+        W = self._weights if return_std else self.mean[:, None]
+        Wt = np.ascontiguousarray((W * scale[:, None]).T, np.float32)
+        bias = (offset @ W).astype(np.float32)[:, None]
+        var_l = np.float32(float(sigma_l) ** 2)
+        N = flat.shape[1]
+        mean = np.empty(N, np.float32)
+        std = np.empty(N, np.float32) if return_std else None
+        for start in range(0, N, STORED_CHUNK):
+            stop = min(start + STORED_CHUNK, N)
+            r = Wt @ flat[:, start:stop].astype(np.float32)
+            r += bias
+            mean[start:stop] = r[-1]
+            if std is not None:
+                z = r[:k]
+                var = np.einsum("ij,ij->j", z, z)
+                var += var_l
+                np.sqrt(var, out=std[start:stop])
+        if std is None:
+            return mean.reshape(lead)
+        return mean.reshape(lead), std.reshape(lead)
+
 
 class BayesianLinearModel:
     """Bayesian linear map from features to ln cost, learned and unlearned online.
@@ -344,6 +391,12 @@ class BayesianLinearModel:
         if np.shape(X)[-1:] != (k,):
             raise ValueError(f"need features (..., {k}), got shape {np.shape(X)}")
         return self.posterior().predict(X, self.sigma_l, return_std, chunk_rows)
+
+    def predict_stored(
+        self, stored: ArrayLike, scale: ArrayLike, offset: ArrayLike, return_std: bool = True
+    ) -> NDArray[np.float32] | tuple[NDArray[np.float32], NDArray[np.float32]]:
+        """μ and σ_p of ln cost on stored band-major features; see `Posterior.predict_stored`."""
+        return self.posterior().predict_stored(stored, scale, offset, self.sigma_l, return_std)
 
     def log_evidence(self) -> float:
         """log p(y_1..y_n) (nats) of the learned labels under the prior and noise s².

@@ -29,6 +29,7 @@ from mollsvc.service.scenes import FeatureSetRegistry
 from mollsvc.store import MissionRecord, MissionStore, MissionTransaction
 from tiles.cache import DEFAULT_CACHE_BYTES, BlockCache
 from tiles.grid import transform_xy
+from tiles.reader import RasterReader
 from tiles.store import Scene, SceneStore
 
 log = logging.getLogger(__name__)
@@ -658,6 +659,11 @@ class FrozenModel:
     def predict(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.posterior.predict(X, self.sigma_l)
 
+    def predict_stored(
+        self, stored: np.ndarray, scale: np.ndarray, offset: np.ndarray, return_std: bool = True
+    ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+        return self.posterior.predict_stored(stored, scale, offset, self.sigma_l, return_std)
+
 
 def predict_window(
     scene: Scene,
@@ -673,18 +679,25 @@ def predict_window(
     `bands`: the indices of the stack bands the model uses (None: all)."""
     d_row, d_col = shift_cells(*offset, scene.grid.resolution)
     shifted = Window(window.col_off + d_col, window.row_off + d_row, window.width, window.height)
-    values = scene.reader(feature_layer_name(featureset_id)).read_values(shifted)
-    if bands is not None:
-        values = values[bands]
-    valid = ~np.ma.getmaskarray(values).any(axis=0)
-    k, rows, cols = values.shape
-    X = np.ascontiguousarray(np.moveaxis(np.ma.getdata(values), 0, -1).reshape(-1, k))
-    mu, sigma = model.predict(X)
-    mu = mu.reshape(rows, cols).astype(np.float32)
-    sigma = sigma.reshape(rows, cols).astype(np.float32)
+    reader = scene.reader(feature_layer_name(featureset_id))
+    stored, scale, offset = stored_features(reader, shifted, bands)
+    valid = ~np.ma.getmaskarray(stored).any(axis=0)
+    mu, sigma = model.predict_stored(np.ma.getdata(stored), scale, offset)
     cost = np.where(valid, from_log_cost(mu), np.nan).astype(np.float32)
     sigma = np.where(valid, sigma, np.nan).astype(np.float32)
     return Prediction(window, cost, sigma, valid & (sigma < confidence_sigma), version, mu)
+
+
+def stored_features(
+    reader: RasterReader, window: Window, bands: np.ndarray | None = None
+) -> tuple[np.ma.MaskedArray, np.ndarray, np.ndarray]:
+    """The stored values (k, rows, cols) of a feature window (masked where no data) and the
+    (k,) scale and offset that decode them (x = stored·scale + offset): the form
+    `predict_stored` takes, with no float copy of the features."""
+    idx = list(range(reader.count)) if bands is None else [int(b) for b in bands]
+    scale = np.array([reader.scales[b] for b in idx], np.float64)
+    offset = np.array([reader.offsets[b] for b in idx], np.float64)
+    return reader.read(window, idx), scale, offset
 
 
 def _rows_features(cells: np.ndarray, X: np.ndarray, rows: CellExamples) -> np.ndarray:

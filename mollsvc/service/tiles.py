@@ -19,7 +19,7 @@ from rasterio.windows import Window
 from mollsvc.costs import from_log_cost, to_log_cost
 from mollsvc.errors import InvalidParameters
 from mollsvc.service.features import feature_layer_name
-from mollsvc.service.missions import MissionService, shift_cells
+from mollsvc.service.missions import MissionService, shift_cells, stored_features
 from mollsvc.store import MissionRecord
 from tiles.cache import BlockCache
 from tiles.colormaps import rgb8
@@ -123,6 +123,7 @@ class TileService:
         model = self.service.model(record)
         threshold = self.service.hyper(record).confidence_sigma
         features = self._source(scene.path(feature_layer_name(record.featureset_id)), None)
+        bands = self.service.bands(record)
         band = MISSION_LAYERS.index(req.layer)
 
         def source(level: int | None, window: Window) -> np.ma.MaskedArray:
@@ -132,16 +133,15 @@ class TileService:
             shifted = Window(
                 window.col_off + d_col, window.row_off + d_row, window.width, window.height
             )
-            values = features(level, shifted)
-            k, rows, cols = values.shape
-            valid = ~np.ma.getmaskarray(values).any(axis=0)
-            flat = np.ascontiguousarray(np.moveaxis(np.ma.getdata(values), 0, -1).reshape(-1, k))
+            stored, scale, offset = stored_features(features.reader(level), shifted, bands)
+            valid = ~np.ma.getmaskarray(stored).any(axis=0)
+            data = np.ma.getdata(stored)
             if band == 0:  # the mean alone: no σ_p to compute
-                out = from_log_cost(model.predict(flat, return_std=False))
+                out = from_log_cost(model.predict_stored(data, scale, offset, return_std=False))
             else:
-                sigma = model.predict(flat)[1]
-                out = sigma if band == 1 else (sigma < threshold).astype(np.float32)
-            out = out.reshape(1, rows, cols).astype(np.float32)
+                sigma = model.predict_stored(data, scale, offset)[1]
+                out = sigma if band == 1 else (sigma < threshold)
+            out = out[None].astype(np.float32, copy=False)
             return np.ma.MaskedArray(out, mask=np.broadcast_to(~valid, out.shape))
 
         return render_tile(source, grid, tms_for(req.tms, grid), req.z, req.x, req.y)
