@@ -58,8 +58,9 @@ RES_EPS = 1e-6
 WEB_MERCATOR = morecantile.tms.get(WEB_MERCATOR_ID)
 
 Source = Callable[[int | None, Window], np.ma.MaskedArray]
-"""Reads (bands, rows, cols) float32 values of `window` on the grid of an overview level
-(None = full resolution), masked where there is no data; must accept empty windows."""
+"""Reads (bands, rows, cols) values of `window` on the grid of an overview level (None =
+full resolution), masked where there is no data; must accept empty windows. Values are
+float32, or uint8 (8-bit imagery as stored, which nearest-neighbour tiles keep as it is)."""
 
 
 class TileOutsideTMS(TilesError):
@@ -72,8 +73,9 @@ class UnsupportedTMS(TilesError):
 
 @dataclass(frozen=True)
 class TileData:
-    """One rendered tile: `data` (bands, rows, cols) float32, 0 where `mask` (rows, cols) is
-    True (no data); `bounds` (left, bottom, right, top) in `crs`, the TMS CRS."""
+    """One rendered tile: `data` (bands, rows, cols) float32 (uint8 from a uint8 source with
+    nearest resampling), 0 where `mask` (rows, cols) is True (no data); `bounds` (left,
+    bottom, right, top) in `crs`, the TMS CRS."""
 
     data: np.ndarray
     mask: np.ndarray
@@ -121,19 +123,34 @@ def overview_level(grid: GridSpec, resolution: float) -> int | None:
 
 class CogSource:
     """A `Source` reading physical values (float32) of `bands` (0-based, default all) of one
-    scene COG at any overview level through the block cache; thread-safe.
+    scene COG at any overview level through the block cache; thread-safe. With `stored`, a
+    uint8 COG whose values are its stored numbers (8-bit imagery) is read as uint8 instead:
+    no float copy to make, warp and round back.
 
     Keep one per layer and reuse it: each level's reader pools its open file handles.
     """
 
     def __init__(
-        self, path: str | Path, cache: BlockCache, bands: Sequence[int] | None = None
+        self,
+        path: str | Path,
+        cache: BlockCache,
+        bands: Sequence[int] | None = None,
+        stored: bool = False,
     ) -> None:
         self.path = Path(path)
         self.cache = cache
         self.bands = list(bands) if bands is not None else None
         self._readers: dict[int | None, RasterReader] = {}
         self._lock = threading.Lock()
+        full = self.reader(None)
+        self.stored = (
+            stored
+            and full.dtype == np.uint8
+            and all(
+                full.scales[b] == 1 and full.offsets[b] == 0
+                for b in (self.bands if self.bands is not None else range(full.count))
+            )
+        )
 
     def reader(self, level: int | None) -> RasterReader:
         """The reader of one overview level (None = full resolution)."""
@@ -144,6 +161,8 @@ class CogSource:
             return reader
 
     def __call__(self, level: int | None, window: Window) -> np.ma.MaskedArray:
+        if self.stored:
+            return self.reader(level).read(window, self.bands)
         return self.reader(level).read_values(window, self.bands)
 
     def close(self) -> None:
@@ -315,10 +334,18 @@ def _check_tile(tms: morecantile.TileMatrixSet, z: int, x: int, y: int) -> None:
 def _masked_tile(
     source: Source, bounds: tuple[float, float, float, float], crs: CRS, size: int
 ) -> TileData:
-    bands = source(None, Window(0, 0, 0, 0)).shape[0]
+    empty = source(None, Window(0, 0, 0, 0))
     return TileData(
-        np.zeros((bands, size, size), np.float32), np.ones((size, size), bool), bounds, crs
+        np.zeros((empty.shape[0], size, size), _tile_dtype(empty.dtype)),
+        np.ones((size, size), bool),
+        bounds,
+        crs,
     )
+
+
+def _tile_dtype(dtype: np.dtype) -> np.dtype:
+    """The dtype of tile data from source values of `dtype`: uint8 stays, the rest float32."""
+    return np.dtype(np.uint8) if dtype == np.uint8 else np.dtype(np.float32)
 
 
 def _aligned_window(
@@ -392,7 +419,7 @@ def render_tile(
     if aligned is not None:
         values = source(level, aligned)
         mask = np.ma.getmaskarray(values).any(axis=0)
-        data = np.where(mask, np.float32(0), np.ma.getdata(values)).astype(np.float32)
+        data = np.where(mask, 0, np.ma.getdata(values)).astype(_tile_dtype(values.dtype))
         return TileData(data, mask, bounds, crs)
 
     win = level_grid.window_for_bounds(*footprint)
@@ -492,7 +519,7 @@ def _remap_nearest(
         )
 
     mask = gather((~np.ma.getmaskarray(values).any(axis=0)).astype(np.uint8)) == 0
-    raw = np.ma.getdata(values).astype(np.float32, copy=False)
+    raw = np.ma.getdata(values).astype(_tile_dtype(values.dtype), copy=False)
     data = np.stack([gather(np.ascontiguousarray(band)) for band in raw])
     data[:, mask] = 0
     return data, mask

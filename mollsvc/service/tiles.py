@@ -54,12 +54,13 @@ class TileService:
         self._sources: dict[tuple, CogSource] = {}
         self._lock = threading.Lock()
 
-    def _source(self, path: object, bands: list[int] | None) -> CogSource:
-        key = (str(path), None if bands is None else tuple(bands))
+    def _source(self, path: object, bands: list[int] | None, stored: bool = False) -> CogSource:
+        key = (str(path), None if bands is None else tuple(bands), stored)
         with self._lock:
             src = self._sources.get(key)
             if src is None:
-                src = self._sources[key] = CogSource(path, self.service.scenes.cache, bands)
+                cache = self.service.scenes.cache
+                src = self._sources[key] = CogSource(path, cache, bands, stored)
             return src
 
     def lookup(
@@ -100,7 +101,9 @@ class TileService:
         grid = scene.grid
         if req.layer in ("image", "bw"):
             layer = scene.layer(req.layer)
-            source = self._source(scene.path(req.layer), list(range(min(3, len(layer.bands)))))
+            bands = list(range(min(3, len(layer.bands))))
+            # PNG imagery from 8-bit COGs stays uint8; other formats are physical float32
+            source = self._source(scene.path(req.layer), bands, stored=req.fmt == "png")
         else:
             fs_id = scene.manifest.get("default_feature_set")
             names = scene.layer(feature_layer_name(fs_id)).bands if fs_id else ()
@@ -157,7 +160,8 @@ class TileService:
                 tile.data, tile.mask, tile.crs, tile.transform, names[: tile.data.shape[0]]
             )
         if req.kind == "scene" and req.layer in ("image", "bw"):
-            return encode_png_rgba(rgb8(tile.data), tile.mask)
+            rgb = tile.data if tile.data.dtype == np.uint8 else rgb8(tile.data)
+            return encode_png_rgba(rgb, tile.mask)
         if req.kind == "scene":
             return encode_png_colormap(tile.data[0], tile.mask, req.style or "feature")
         values = to_log_cost(tile.data[0]) if req.layer == "cost" else tile.data[0]
