@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import rasterio
+from rasterio.enums import MaskFlags
 from rasterio.windows import Window
 
 from tiles.cache import BlockCache
@@ -44,6 +45,11 @@ class RasterReader:
             self.scales, self.offsets = tuple(ds.scales), tuple(ds.offsets)
             self.crs = ds.crs
             levels = len(ds.overviews(1))
+            # where every band's mask is its nodata value, blocks are read without GDAL's
+            # mask band (which scans each block a second time) and masked by comparison
+            self._mask_by_nodata = self.nodata is not None and all(
+                flags == [MaskFlags.nodata] for flags in ds.mask_flag_enums
+            )
         if overview_level is not None and not 0 <= overview_level < levels:
             raise ValueError(
                 f"{self.path} has overview levels 0–{levels - 1}, not {overview_level}"
@@ -75,9 +81,13 @@ class RasterReader:
         )
         ds = self._acquire()
         try:
-            return ds.read(window=window, masked=True)
+            if not self._mask_by_nodata:
+                return ds.read(window=window, masked=True)
+            data = ds.read(window=window)
         finally:
             self._handles.put(ds)
+        mask = np.isnan(data) if math.isnan(self.nodata) else data == data.dtype.type(self.nodata)
+        return np.ma.MaskedArray(data, mask=mask)
 
     def block(self, block_row: int, block_col: int) -> np.ma.MaskedArray:
         """One decoded block (bands, rows, cols), from the cache; read-only."""
