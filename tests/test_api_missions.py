@@ -94,6 +94,17 @@ def test_malformed_batches_get_422_saying_what_was_wrong(client, mission, body, 
     assert fragment in r.json()["detail"]
 
 
+@pytest.mark.parametrize(
+    "hyper", [{"sigma_g": 1.8e247}, {"sigma_l": -0.1}, {"sigma_l": 0, "sigma_g": 0}]
+)
+def test_out_of_range_noise_hyperparameters_get_422_naming_the_accepted_range(
+    client, hyper
+) -> None:
+    r = client.post("/missions", json={"scene": "dubai-sample", "hyperparameters": hyper})
+    assert r.status_code == 422, r.text
+    assert "sigma_l and sigma_g" in r.json()["detail"]
+
+
 def test_nan_coordinates_are_rejected_and_counted_not_learned(client, mission) -> None:
     before = client.get(f"/missions/{mission}").json()
     body = json.dumps({"batch_id": "nan", "samples": [[float("nan"), 1.0, 30.0, 2.0]] * 3})

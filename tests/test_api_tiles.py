@@ -71,6 +71,17 @@ def mission(client: TestClient) -> str:
     return r.json()["id"]
 
 
+@pytest.fixture(scope="module")
+def subset_mission(client: TestClient, mission: str) -> str:
+    """A mission that uses three of its feature set's features, after six batches."""
+    names = list(client.get(f"/missions/{mission}").json()["weights"])
+    hyper = {"alpha": 0.3, "max_range_m": 11, "features": [names[1], names[4], names[6]]}
+    r = client.post("/missions", json={"scene": SCENE, "hyperparameters": hyper})
+    assert r.status_code == 201, r.text
+    push_batches(client, r.json()["id"], range(6))
+    return r.json()["id"]
+
+
 def maxzoom_limits(grid) -> tuple[int, tuple[int, int, int, int]]:
     """The native zoom of the scene and its tile limits (min_col, min_row, max_col, max_row)."""
     z = zoom_range(WEB_MERCATOR, grid)[1]
@@ -153,9 +164,11 @@ def fetch_npy_mosaic(client: TestClient, mission: str, z: int, limits, layer: st
 
 
 @pytest.mark.parametrize("layer", ["cost", "sigma"])
+@pytest.mark.parametrize("features", ["all", "subset"])
 def test_npy_mission_tiles_equal_the_service_prediction_at_the_same_coordinates(
-    client, app, grid, mission, layer
+    request, client, app, grid, layer, features
 ) -> None:
+    mission = request.getfixturevalue("mission" if features == "all" else "subset_mission")
     # a block of tiles over the scene's upper-left corner: its edges and its interior
     z, (c0, r0, _, _) = maxzoom_limits(grid)
     mosaic = fetch_npy_mosaic(client, mission, z, (c0, r0, c0 + 3, r0 + 2), layer)

@@ -39,6 +39,8 @@ STATS_RTOL = 1e-9
 # how long a mission record read from the store is trusted without checking its stamp
 # (seconds): bounds how late this process sees changes made by other processes
 RECORD_TTL_S = 1.0
+# largest accepted σ_l or σ_g (ln cost): far beyond any real noise, and σ² stays finite
+MAX_SIGMA = 1e3
 
 
 @dataclass(frozen=True)
@@ -64,8 +66,8 @@ class Hyperparameters:
         alphas = np.atleast_1d(np.asarray(self.alpha, np.float64))
         checks = {
             "alpha": bool(np.all(np.isfinite(alphas) & (alphas > 0))),
-            "sigma_l": math.isfinite(self.sigma_l) and self.sigma_l >= 0,
-            "sigma_g": math.isfinite(self.sigma_g) and self.sigma_g >= 0,
+            "sigma_l": 0 <= self.sigma_l <= MAX_SIGMA,
+            "sigma_g": 0 <= self.sigma_g <= MAX_SIGMA,
             "max_range_m": math.isfinite(self.max_range_m) and self.max_range_m > 0,
             "range_bucket_m": math.isfinite(self.range_bucket_m) and self.range_bucket_m > 0,
             "confidence_sigma": self.confidence_sigma > 0,
@@ -73,8 +75,9 @@ class Hyperparameters:
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
             raise InvalidParameters(
-                f"invalid {', '.join(bad)}: alpha must be > 0, sigma_l and sigma_g >= 0 "
-                "(not both 0), max_range_m, range_bucket_m and confidence_sigma > 0"
+                f"invalid {', '.join(bad)}: alpha must be > 0, sigma_l and sigma_g in "
+                f"[0, {MAX_SIGMA:g}] (not both 0), max_range_m, range_bucket_m and "
+                "confidence_sigma > 0"
             )
         if self.sigma_l == 0 and self.sigma_g == 0:
             raise InvalidParameters("sigma_l and sigma_g cannot both be 0")
