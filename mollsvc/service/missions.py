@@ -26,9 +26,10 @@ from mollsvc.learning import ARDResult, BayesianLinearModel, Posterior, Sufficie
 from mollsvc.ledger import CellExamples, LedgerPolicy, merge
 from mollsvc.service.features import feature_layer_name
 from mollsvc.service.scenes import FeatureSetRegistry
-from mollsvc.store import MissionRecord, MissionStore
+from mollsvc.store import MissionRecord, MissionStore, MissionTransaction
 from tiles.cache import DEFAULT_CACHE_BYTES, BlockCache
 from tiles.grid import transform_xy
+from tiles.reader import RasterReader
 from tiles.store import Scene, SceneStore
 
 log = logging.getLogger(__name__)
@@ -38,6 +39,8 @@ STATS_RTOL = 1e-9
 # how long a mission record read from the store is trusted without checking its stamp
 # (seconds): bounds how late this process sees changes made by other processes
 RECORD_TTL_S = 1.0
+# largest accepted σ_l or σ_g (ln cost): far beyond any real noise, and σ² stays finite
+MAX_SIGMA = 1e3
 
 
 @dataclass(frozen=True)
@@ -63,8 +66,8 @@ class Hyperparameters:
         alphas = np.atleast_1d(np.asarray(self.alpha, np.float64))
         checks = {
             "alpha": bool(np.all(np.isfinite(alphas) & (alphas > 0))),
-            "sigma_l": math.isfinite(self.sigma_l) and self.sigma_l >= 0,
-            "sigma_g": math.isfinite(self.sigma_g) and self.sigma_g >= 0,
+            "sigma_l": 0 <= self.sigma_l <= MAX_SIGMA,
+            "sigma_g": 0 <= self.sigma_g <= MAX_SIGMA,
             "max_range_m": math.isfinite(self.max_range_m) and self.max_range_m > 0,
             "range_bucket_m": math.isfinite(self.range_bucket_m) and self.range_bucket_m > 0,
             "confidence_sigma": self.confidence_sigma > 0,
@@ -72,8 +75,9 @@ class Hyperparameters:
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
             raise InvalidParameters(
-                f"invalid {', '.join(bad)}: alpha must be > 0, sigma_l and sigma_g >= 0 "
-                "(not both 0), max_range_m, range_bucket_m and confidence_sigma > 0"
+                f"invalid {', '.join(bad)}: alpha must be > 0, sigma_l and sigma_g in "
+                f"[0, {MAX_SIGMA:g}] (not both 0), max_range_m, range_bucket_m and "
+                "confidence_sigma > 0"
             )
         if self.sigma_l == 0 and self.sigma_g == 0:
             raise InvalidParameters("sigma_l and sigma_g cannot both be 0")
@@ -257,6 +261,11 @@ class MissionService:
         with self._lock:
             self._records.pop(mission_id, None)
 
+    def _remember(self, record: MissionRecord) -> None:
+        """Take a record this service has just committed as current."""
+        with self._lock:
+            self._records[record.id] = (record, time.monotonic())
+
     def hyper(self, record: MissionRecord) -> Hyperparameters:
         return Hyperparameters.from_dict(record.params)
 
@@ -357,8 +366,9 @@ class MissionService:
     # --- ingest ---------------------------------------------------------------------------
 
     def ingest(self, mission_id: str, batch: SampleBatch) -> IngestResult:
-        """Apply a batch in one transaction; a batch id seen before changes nothing and
-        returns the counts it had (with `duplicate` set)."""
+        """Apply a batch in one transaction (shared with batches other threads send at the
+        same time: `MissionStore.apply`), returning once it is committed; a batch id seen
+        before changes nothing and returns the counts it had (with `duplicate` set)."""
         if not batch.batch_id or len(batch.batch_id) > 128:
             raise InvalidSamples("batch_id must be a non-empty string of at most 128 characters")
         n = len(batch.x)
@@ -406,43 +416,45 @@ class MissionService:
         ignored_range = int((finite & good_cost & inside & ~in_range).sum())
         log_cost = to_log_cost(batch.cost[usable])
         buckets = policy.bucket(batch.range_m[usable])
+        # features are read before the write transaction (off the writer's critical path),
+        # and again inside it only if the mission's offset changed meanwhile
+        features = self._batch_features(scene, record, cells)
 
-        with self.missions.transaction(mission_id) as txn:
+        def apply(txn: MissionTransaction) -> tuple[IngestResult, MissionRecord]:
             previous = txn.applied_batch(batch.batch_id)
             if previous is not None:
-                return IngestResult(**{**previous, "duplicate": True})
-            record = txn.record
-            X, has_features = self.cell_features(
-                scene,
-                record.featureset_id,
-                cells,
-                (record.offset_x, record.offset_y),
-                self.bands(record),
+                return IngestResult(**{**previous, "duplicate": True}), txn.record
+            current = txn.record
+            X, has_features = (
+                features
+                if _same_features(current, record)
+                else self._batch_features(scene, current, cells)
             )
             # cells whose imagery (under the offset) has no features cannot be learned
-            rejected["outside_scene"] += int((~has_features).sum())
-            cells, log_cost, buckets = (
+            skipped = dict(rejected)
+            skipped["outside_scene"] += int((~has_features).sum())
+            kept, y, kept_buckets = (
                 cells[has_features],
                 log_cost[has_features],
                 buckets[has_features],
             )
-            feature_of = dict(zip(cells.tolist(), X[has_features], strict=True))
-            update = merge(txn.ledger_rows(cells), cells, buckets, log_cost)
-            stats = record.stats.copy()
+            X = X[has_features]
+            update = merge(txn.ledger_rows(kept), kept, kept_buckets, y)
+            stats = current.stats.copy()
             if len(update.unlearn):
-                stats.unlearn(_rows_features(feature_of, update.unlearn), update.unlearn.y)
+                stats.unlearn(_rows_features(kept, X, update.unlearn), update.unlearn.y)
             if len(update.learn):
-                stats.learn(_rows_features(feature_of, update.learn), update.learn.y)
+                stats.learn(_rows_features(kept, X, update.learn), update.learn.y)
             changed = len(update.learn) > 0
-            version = record.version + 1 if changed else record.version
+            version = current.version + 1 if changed else current.version
             txn.write_rows(update.learn)
             result = IngestResult(
                 batch_id=batch.batch_id,
                 duplicate=False,
                 received=n,
-                accepted=len(cells),
+                accepted=len(kept),
                 ignored_range=ignored_range,
-                rejected=rejected,
+                rejected=skipped,
                 new_cells=update.new_cells,
                 replaced=update.replaced,
                 averaged=update.averaged,
@@ -452,15 +464,30 @@ class MissionService:
             )
             txn.record_batch(batch.batch_id, version, result.to_dict(), vehicle)
             txn.save(
-                record.evolve(
+                current.evolve(
                     stats=stats,
                     version=version,
-                    n_batches=record.n_batches + 1,
-                    n_samples=record.n_samples + n,
+                    n_batches=current.n_batches + 1,
+                    n_samples=current.n_samples + n,
                 )
             )
-        self._forget(mission_id)
+            return result, txn.record
+
+        result, saved = self.missions.apply(mission_id, apply)
+        self._remember(saved)
         return result
+
+    def _batch_features(
+        self, scene: Scene, record: MissionRecord, cells: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Features (m, k) and validity (m,) of vehicle-frame cells under the mission's offset."""
+        return self.cell_features(
+            scene,
+            record.featureset_id,
+            cells,
+            (record.offset_x, record.offset_y),
+            self.bands(record),
+        )
 
     # --- prediction -----------------------------------------------------------------------
 
@@ -635,6 +662,11 @@ class FrozenModel:
     def predict(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.posterior.predict(X, self.sigma_l)
 
+    def predict_stored(
+        self, stored: np.ndarray, scale: np.ndarray, offset: np.ndarray, return_std: bool = True
+    ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+        return self.posterior.predict_stored(stored, scale, offset, self.sigma_l, return_std)
+
 
 def predict_window(
     scene: Scene,
@@ -650,22 +682,43 @@ def predict_window(
     `bands`: the indices of the stack bands the model uses (None: all)."""
     d_row, d_col = shift_cells(*offset, scene.grid.resolution)
     shifted = Window(window.col_off + d_col, window.row_off + d_row, window.width, window.height)
-    values = scene.reader(feature_layer_name(featureset_id)).read_values(shifted)
-    if bands is not None:
-        values = values[bands]
-    valid = ~np.ma.getmaskarray(values).any(axis=0)
-    k, rows, cols = values.shape
-    X = np.ascontiguousarray(np.moveaxis(np.ma.getdata(values), 0, -1).reshape(-1, k))
-    mu, sigma = model.predict(X)
-    mu = mu.reshape(rows, cols).astype(np.float32)
-    sigma = sigma.reshape(rows, cols).astype(np.float32)
+    reader = scene.reader(feature_layer_name(featureset_id))
+    stored, scale, offset = stored_features(reader, shifted, bands)
+    valid = ~np.ma.getmaskarray(stored).any(axis=0)
+    mu, sigma = model.predict_stored(np.ma.getdata(stored), scale, offset)
     cost = np.where(valid, from_log_cost(mu), np.nan).astype(np.float32)
     sigma = np.where(valid, sigma, np.nan).astype(np.float32)
     return Prediction(window, cost, sigma, valid & (sigma < confidence_sigma), version, mu)
 
 
-def _rows_features(feature_of: dict, rows: CellExamples) -> np.ndarray:
-    return np.stack([feature_of[int(c)] for c in rows.cells])
+def stored_features(
+    reader: RasterReader, window: Window, bands: np.ndarray | None = None
+) -> tuple[np.ma.MaskedArray, np.ndarray, np.ndarray]:
+    """The stored values (k, rows, cols) of a feature window (masked where no data) and the
+    (k,) scale and offset that decode them (x = stored·scale + offset): the form
+    `predict_stored` takes, with no float copy of the features."""
+    idx = list(range(reader.count)) if bands is None else [int(b) for b in bands]
+    scale = np.array([reader.scales[b] for b in idx], np.float64)
+    offset = np.array([reader.offsets[b] for b in idx], np.float64)
+    return reader.read(window, idx), scale, offset
+
+
+def _rows_features(cells: np.ndarray, X: np.ndarray, rows: CellExamples) -> np.ndarray:
+    """Features (m, k) of ledger `rows`, whose cells are among `cells` (n,) with features
+    X (n, k) (a cell listed twice has the same features both times)."""
+    order = np.argsort(cells, kind="stable")
+    at = np.searchsorted(cells[order], rows.cells)
+    return X[order[at]]
+
+
+def _same_features(a: MissionRecord, b: MissionRecord) -> bool:
+    """Whether two states of a mission read the same features for a cell."""
+    return (a.featureset_id, a.offset_x, a.offset_y, a.params) == (
+        b.featureset_id,
+        b.offset_x,
+        b.offset_y,
+        b.params,
+    )
 
 
 def _stats_close(a: SufficientStats, b: SufficientStats) -> bool:

@@ -19,7 +19,7 @@ from rasterio.windows import Window
 from mollsvc.costs import from_log_cost, to_log_cost
 from mollsvc.errors import InvalidParameters
 from mollsvc.service.features import feature_layer_name
-from mollsvc.service.missions import MissionService, shift_cells
+from mollsvc.service.missions import MissionService, shift_cells, stored_features
 from mollsvc.store import MissionRecord
 from tiles.cache import BlockCache
 from tiles.colormaps import rgb8
@@ -54,12 +54,13 @@ class TileService:
         self._sources: dict[tuple, CogSource] = {}
         self._lock = threading.Lock()
 
-    def _source(self, path: object, bands: list[int] | None) -> CogSource:
-        key = (str(path), None if bands is None else tuple(bands))
+    def _source(self, path: object, bands: list[int] | None, stored: bool = False) -> CogSource:
+        key = (str(path), None if bands is None else tuple(bands), stored)
         with self._lock:
             src = self._sources.get(key)
             if src is None:
-                src = self._sources[key] = CogSource(path, self.service.scenes.cache, bands)
+                cache = self.service.scenes.cache
+                src = self._sources[key] = CogSource(path, cache, bands, stored)
             return src
 
     def lookup(
@@ -100,7 +101,9 @@ class TileService:
         grid = scene.grid
         if req.layer in ("image", "bw"):
             layer = scene.layer(req.layer)
-            source = self._source(scene.path(req.layer), list(range(min(3, len(layer.bands)))))
+            bands = list(range(min(3, len(layer.bands))))
+            # PNG imagery from 8-bit COGs stays uint8; other formats are physical float32
+            source = self._source(scene.path(req.layer), bands, stored=req.fmt == "png")
         else:
             fs_id = scene.manifest.get("default_feature_set")
             names = scene.layer(feature_layer_name(fs_id)).bands if fs_id else ()
@@ -123,6 +126,7 @@ class TileService:
         model = self.service.model(record)
         threshold = self.service.hyper(record).confidence_sigma
         features = self._source(scene.path(feature_layer_name(record.featureset_id)), None)
+        bands = self.service.bands(record)
         band = MISSION_LAYERS.index(req.layer)
 
         def source(level: int | None, window: Window) -> np.ma.MaskedArray:
@@ -132,16 +136,15 @@ class TileService:
             shifted = Window(
                 window.col_off + d_col, window.row_off + d_row, window.width, window.height
             )
-            values = features(level, shifted)
-            k, rows, cols = values.shape
-            valid = ~np.ma.getmaskarray(values).any(axis=0)
-            flat = np.ascontiguousarray(np.moveaxis(np.ma.getdata(values), 0, -1).reshape(-1, k))
+            stored, scale, offset = stored_features(features.reader(level), shifted, bands)
+            valid = ~np.ma.getmaskarray(stored).any(axis=0)
+            data = np.ma.getdata(stored)
             if band == 0:  # the mean alone: no σ_p to compute
-                out = from_log_cost(model.predict(flat, return_std=False))
+                out = from_log_cost(model.predict_stored(data, scale, offset, return_std=False))
             else:
-                sigma = model.predict(flat)[1]
-                out = sigma if band == 1 else (sigma < threshold).astype(np.float32)
-            out = out.reshape(1, rows, cols).astype(np.float32)
+                sigma = model.predict_stored(data, scale, offset)[1]
+                out = sigma if band == 1 else (sigma < threshold)
+            out = out[None].astype(np.float32, copy=False)
             return np.ma.MaskedArray(out, mask=np.broadcast_to(~valid, out.shape))
 
         return render_tile(source, grid, tms_for(req.tms, grid), req.z, req.x, req.y)
@@ -157,7 +160,8 @@ class TileService:
                 tile.data, tile.mask, tile.crs, tile.transform, names[: tile.data.shape[0]]
             )
         if req.kind == "scene" and req.layer in ("image", "bw"):
-            return encode_png_rgba(rgb8(tile.data), tile.mask)
+            rgb = tile.data if tile.data.dtype == np.uint8 else rgb8(tile.data)
+            return encode_png_rgba(rgb, tile.mask)
         if req.kind == "scene":
             return encode_png_colormap(tile.data[0], tile.mask, req.style or "feature")
         values = to_log_cost(tile.data[0]) if req.layer == "cost" else tile.data[0]
