@@ -104,7 +104,7 @@ def oracle_log_cost(
 
 def log_errors(predicted: NDArray, truth: NDArray, where: NDArray[np.bool_]) -> NDArray:
     """|predicted − truth| (ln cost) on `where` cells with a prediction. Predictions are
-    scored as served: clipped to the cost range [16, 65535] (a linear map can predict
+    scored as served: clipped to the cost range of `mollsvc.costs` (a linear map can predict
     ln costs far outside it where it extrapolates; the map it serves cannot)."""
     ok = where & np.isfinite(predicted)
     served = np.clip(predicted[ok], LOG_COST_MIN, LOG_COST_MAX)
