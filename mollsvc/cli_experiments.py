@@ -20,6 +20,7 @@ from mollsvc.plots import png_figure
 from mollsvc.service.missions import Hyperparameters, MissionService
 from mollsvc.service.scenes import ingest, register_sample_scene
 from mollsvc.sim.courses import draw_courses
+from mollsvc.sim.drive import DriveParams
 from mollsvc.sim.table1 import format_table, plot_course, run_table1, summary, write_report
 from mollsvc.sim.transport import InProcessClient
 from mollsvc.sim.world import load_classes, read_legend, sample_world, world_from_classes
@@ -111,6 +112,12 @@ def _out(args: argparse.Namespace) -> Path:
     return out
 
 
+EXPERIMENT_DRIVE = DriveParams(push_every_s=DriveParams().prior_every_s)
+"""In-process experiments send the samples gathered between two prior pulls as one batch
+just before the pull: the model at every pull is the same as with a batch per tick (the
+ledger is order-independent), in a tenth of the transactions."""
+
+
 def _drive_moll(args, service: MissionService, name: str, world, every_s: float = 1e9):
     """One MOLL mission driving seeded courses one after another for --minutes: its
     learning curve (scored every `every_s` of driving) and id."""
@@ -121,7 +128,15 @@ def _drive_moll(args, service: MissionService, name: str, world, every_s: float 
         courses = draw_courses(world, 50, seed=args.seed, min_distance_m=args.min_distance)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    return moll_curve(service, name, world, courses, every_s=every_s, max_time_s=args.minutes * 60)
+    return moll_curve(
+        service,
+        name,
+        world,
+        courses,
+        every_s=every_s,
+        max_time_s=args.minutes * 60,
+        params=EXPERIMENT_DRIVE,
+    )
 
 
 def _cmd_table1(args: argparse.Namespace) -> int:
@@ -146,7 +161,7 @@ def _cmd_table1(args: argparse.Namespace) -> int:
     def log(line: str) -> None:
         print(line, file=sys.stderr, flush=True)
 
-    results = run_table1(world, courses, new_client, log=log)
+    results = run_table1(world, courses, new_client, params=EXPERIMENT_DRIVE, log=log)
     report = {"scene": name, "seed": args.seed, **summary(results, courses)}
     out = _out(args)
     path = write_report(report, out)

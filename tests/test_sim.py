@@ -12,7 +12,7 @@ from mollsvc.service.scenes import register_sample_scene
 from mollsvc.sim.courses import DRIVABLE_MAX_COST, draw_courses
 from mollsvc.sim.drive import DriveParams, drive
 from mollsvc.sim.perception import Perception, Sensor
-from mollsvc.sim.planner import PlanningMap, block_max
+from mollsvc.sim.planner import PlanningMap, block_max, plan_weight
 from mollsvc.sim.transport import InProcessClient
 from mollsvc.sim.world import LETHAL_COST, sample_world
 from tests.api_helpers import truth_cost
@@ -118,8 +118,9 @@ def test_with_a_perfect_prior_the_vehicle_drives_the_planners_optimum(setup, cou
     result = drive(world, course.start, course.goal, "oracle", perception=PERFECT, params=params)
     assert result.finished and result.interventions == 0
     pmap = PlanningMap(world.grid, 2, params.default_cost)
-    truth = block_max(world.cost, 2, LETHAL_COST).astype(np.float64)
-    truth[truth >= pmap.blocked_above] = np.inf
+    true_cost = block_max(world.cost, 2, LETHAL_COST)
+    truth = plan_weight(true_cost, pmap.objective, pmap.blocked_above)
+    truth[true_cost >= pmap.blocked_above] = np.inf
     start, goal = pmap.cell_of(*course.start), pmap.cell_of(*course.goal)
     optimum = least_cost_path(truth, start, goal, resolution=pmap.resolution).cost
     cells = result.visited

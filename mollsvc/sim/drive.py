@@ -40,12 +40,13 @@ MODES = ("perception", "moll", "oracle")
 
 @dataclass(frozen=True)
 class PriorPatch:
-    """A prior on the scene grid: window origin (row0, col0), cost and confidence
-    (rows, cols)."""
+    """A prior on the scene grid: window origin (row0, col0); predicted ln cost μ, σ_p (ln
+    cost) and confidence (rows, cols)."""
 
     row0: int
     col0: int
-    cost: NDArray[np.float32]
+    mu: NDArray[np.float32]
+    sigma: NDArray[np.float32]
     confident: NDArray[np.bool_]
 
 
@@ -60,18 +61,23 @@ class PriorClient(Protocol):
 @dataclass(frozen=True)
 class DriveParams:
     """tick_hz: perception and control rate; push_range_m: samples pushed (≤ the
-    service's max range); prior_every_s / patch_radius_m: the prior pulls; replan_s;
-    planning_resolution_m: planning cell size (a whole number of scene cells);
-    default_cost: assumed where nothing is known; goal_radius_m; stuck_s;
-    guide_radius_m; max_time_s."""
+    service's max range); push_every_s: how often the samples gathered since the last
+    push are sent as one batch (a tick: every tick's own batch; at most prior_every_s, so
+    every prior pull sees every sample sensed before it); prior_every_s / patch_radius_m:
+    the prior pulls; replan_s; planning_resolution_m: planning cell size (a whole number
+    of scene cells); default_cost: assumed where nothing is known; objective and risk_z:
+    the planner's (`PlanningMap`); goal_radius_m; stuck_s; guide_radius_m; max_time_s."""
 
     tick_hz: float = 5.0
     push_range_m: float = 12.0
+    push_every_s: float = 0.2
     prior_every_s: float = 2.0
     patch_radius_m: float = 75.0
     replan_s: float = 2.0
     planning_resolution_m: float = 1.0
     default_cost: float = 48.0
+    objective: str = "time"
+    risk_z: float = 0.0
     goal_radius_m: float = 2.0
     stuck_s: float = 120.0
     guide_radius_m: float = 30.0
@@ -132,7 +138,13 @@ def drive(
     perception = perception or Perception()
     rng = np.random.default_rng(seed)
     factor = max(1, round(params.planning_resolution_m / world.grid.resolution))
-    pmap = PlanningMap(world.grid, factor, params.default_cost)
+    pmap = PlanningMap(
+        world.grid,
+        factor,
+        params.default_cost,
+        objective=params.objective,
+        risk_z=params.risk_z,
+    )
     if mode == "oracle":
         pmap.set_prior_everywhere(world.cost)
     sensor = Sensor(world, perception)
@@ -145,7 +157,8 @@ def drive(
     t, distance, tick = 0.0, 0.0, 0
     lethal_entries = stuck_events = replans = 0
     path: NDArray[np.float64] | None = None
-    next_plan, next_prior = 0.0, 0.0
+    next_plan, next_prior, next_push = 0.0, 0.0, 0.0
+    unsent: list[NDArray[np.float64]] = []
     remaining = geodesic_distance(world, pmap, goal_cell)
     best_dist, best_pose, best_t = remaining[pmap.cell_of(*pos)], pos.copy(), 0.0
     planned_version = -1
@@ -159,11 +172,14 @@ def drive(
         rows, cols = world.grid.xy_to_rowcol(samples[:, 0], samples[:, 1])
         pmap.add_perception(rows, cols, samples[:, 2], samples[:, 3])
         if mode == "moll":
-            near = samples[samples[:, 3] <= params.push_range_m]
-            client.push(f"t{tick:06d}", near, (float(pos[0]), float(pos[1])))
+            unsent.append(samples[samples[:, 3] <= params.push_range_m])
+            if t >= next_push or t >= next_prior:
+                client.push(f"t{tick:06d}", np.vstack(unsent), (float(pos[0]), float(pos[1])))
+                unsent.clear()
+                next_push = t + min(params.push_every_s, params.prior_every_s) - 1e-9
             if t >= next_prior:
                 patch = client.prior(pos[0], pos[1], params.patch_radius_m)
-                pmap.set_prior(patch.row0, patch.col0, patch.cost, patch.confident)
+                pmap.set_prior(patch.row0, patch.col0, patch.mu, patch.sigma, patch.confident)
                 next_prior = t + params.prior_every_s
         # plan
         blocked_ahead = path is not None and _blocked(pmap, path[:8])
@@ -238,7 +254,7 @@ def _result(mode, finished, t, distance, lethal, stuck, replans, track, visited)
 
 def _blocked(pmap: PlanningMap, points: NDArray[np.float64]) -> bool:
     """True if the map now says one of these points (x, y) is impassable."""
-    return any(pmap.perceived[pmap.cell_of(x, y)] >= pmap.blocked_above for x, y in points)
+    return any(pmap.blocked[pmap.cell_of(x, y)] for x, y in points)
 
 
 def _advance(

@@ -3,11 +3,22 @@
 Frames: a planning grid of `factor`×`factor` blocks of scene cells (planning cell (i, j)
 covers scene rows i·f … i·f+f-1, cols j·f …). A planning cell's cost is the largest of
 its scene cells' costs (conservative: one lethal scene cell blocks the block). Layers:
-1. perceived — the closest-range estimate seen so far (any sub-cell);
-2. prior — the mission's prior where it is confident (or the true map, for the oracle);
+1. perceived — fused perception: a log-odds of "impassable" accumulated over every
+   reading of the block (a reading at or above `blocked_above` adds `lethal_hit`, a
+   passable one subtracts `lethal_miss`, clamped to ±`lethal_clamp`), so one misread
+   cannot clear an obstacle seen many times (nor block open ground); and the passable
+   cost from the closest-range passable reading;
+2. prior — the mission's prior where it is confident (or the true map, for the oracle),
+   as exp(μ + z·σ_p) for a risk weight z;
 3. default_cost — everywhere else (what a vehicle without a prior assumes).
-Perceived costs at or above `blocked_above` are impassable; the prior never blocks (a
-prediction can be wrong), it only makes cells expensive.
+Cells whose log-odds is > 0 are impassable; the prior never blocks (a prediction can be
+wrong), it only makes cells expensive.
+
+The planner minimises `objective`: "time" — seconds per metre at the speed model's speed
+for the cost (`mollsvc.costs.speed_mps`), which is what the vehicle spends; or "cost" —
+the distance-ratio cost itself (the seed's cost × distance). Under "time" a prior at or
+above `blocked_above` (predicted impassable) keeps its cost-ratio weight in road seconds,
+a deterrent, not a block.
 """
 
 from __future__ import annotations
@@ -17,9 +28,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from mollsvc.costs import COST_MAX
+from mollsvc.costs import COST_MAX, COST_MIN, ROAD_SPEED_MPS, speed_mps
 from mollsvc.planning import InvalidEndpoint, NoPath, least_cost_path
 from tiles.grid import GridSpec
+
+OBJECTIVES = ("time", "cost")
 
 
 def block_max(values: NDArray, factor: int, fill: float) -> NDArray:
@@ -31,23 +44,47 @@ def block_max(values: NDArray, factor: int, fill: float) -> NDArray:
     return padded.reshape(h, factor, w, factor).max(axis=(1, 3))
 
 
+def plan_weight(cost: NDArray, objective: str, blocked_above: float) -> NDArray[np.float64]:
+    """Weight per metre of passable costs (distance ratio) under `objective`: seconds per
+    metre ("time"; costs ≥ blocked_above: their ratio to road in road seconds) or the cost
+    itself ("cost")."""
+    cost = np.asarray(cost, np.float64)
+    if objective == "cost":
+        return cost
+    if objective != "time":
+        raise ValueError(f"objective must be one of {OBJECTIVES}")
+    ratio = cost / (COST_MIN * ROAD_SPEED_MPS)
+    return np.where(cost >= blocked_above, ratio, 1.0 / speed_mps(cost))
+
+
 @dataclass
 class PlanningMap:
-    """grid: the scene grid; factor: scene cells per planning cell along each axis."""
+    """grid: the scene grid; factor: scene cells per planning cell along each axis;
+    risk_z: the prior's cost is exp(μ + risk_z·σ_p); lethal_*: the fusion's log-odds
+    steps and bound (nats)."""
 
     grid: GridSpec
     factor: int
     default_cost: float = 48.0
     blocked_above: float = 30000.0
+    objective: str = "time"
+    risk_z: float = 0.0
+    lethal_hit: float = 3.0
+    lethal_miss: float = 1.0
+    lethal_clamp: float = 10.0
     perceived: NDArray[np.float32] = field(init=False)
     perceived_range: NDArray[np.float32] = field(init=False)
+    lethal_odds: NDArray[np.float32] = field(init=False)
     prior: NDArray[np.float32] = field(init=False)
     version: int = 0
 
     def __post_init__(self) -> None:
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"objective must be one of {OBJECTIVES}")
         self.shape = (-(-self.grid.height // self.factor), -(-self.grid.width // self.factor))
-        self.perceived = np.full(self.shape, np.nan, np.float32)
+        self.perceived = np.full(self.shape, np.nan, np.float32)  # passable cost; NaN: none
         self.perceived_range = np.full(self.shape, np.inf, np.float32)
+        self.lethal_odds = np.zeros(self.shape, np.float32)
         self.prior = np.full(self.shape, np.nan, np.float32)  # NaN: not confident
         self.resolution = self.grid.resolution * self.factor
 
@@ -64,12 +101,18 @@ class PlanningMap:
         y = t.f + (cells[:, 0] * f + f / 2) * t.e
         return np.stack([x, y], axis=1)
 
+    @property
+    def blocked(self) -> NDArray[np.bool_]:
+        """(rows, cols) planning cells perception believes impassable."""
+        return self.lethal_odds > 0
+
     # --- layers ---------------------------------------------------------------------------
 
     def add_perception(self, rows: NDArray, cols: NDArray, cost: NDArray, rng_m: NDArray) -> None:
-        """Scene cells (rows, cols) estimated at cost from range rng_m (m), each once: a
-        planning cell all of whose sub-cells were seen takes their largest estimate, when
-        its closest range is no farther than what it holds."""
+        """Scene cells (rows, cols) estimated at cost from range rng_m (m), each once. A
+        planning cell all of whose sub-cells were seen reads their largest estimate: it
+        moves the cell's log-odds of impassable, and a passable reading at its closest
+        range so far becomes its cost."""
         if not len(rows):
             return
         i, j = rows // self.factor, cols // self.factor
@@ -85,39 +128,49 @@ class PlanningMap:
         ci, cj = np.divmod(cells, self.shape[1])
         f = self.factor
         size = np.minimum(f, self.grid.height - ci * f) * np.minimum(f, self.grid.width - cj * f)
-        held = self.perceived_range.reshape(-1)[cells]
-        take = (near <= held + 0.5 * self.resolution) & (seen == size)
-        cells, worst = cells[take], worst[take]
+        whole = seen == size
+        cells, worst, near = cells[whole], worst[whole], near[whole]
         before = self._effective(cells)
-        self.perceived.reshape(-1)[cells] = worst
-        self.perceived_range.reshape(-1)[cells] = np.minimum(near[take], held[take])
+        lethal = worst >= self.blocked_above
+        odds = self.lethal_odds.reshape(-1)
+        step = np.where(lethal, self.lethal_hit, -self.lethal_miss).astype(np.float32)
+        odds[cells] = np.clip(odds[cells] + step, -self.lethal_clamp, self.lethal_clamp)
+        held = self.perceived_range.reshape(-1)[cells]
+        take = ~lethal & (near <= held + 0.5 * self.resolution)
+        self.perceived.reshape(-1)[cells[take]] = worst[take]
+        self.perceived_range.reshape(-1)[cells[take]] = np.minimum(near[take], held[take])
         self._changed(before, self._effective(cells))
 
     def _effective(self, flat: NDArray) -> NDArray:
-        """The planning cost of flat cell indices (blocked = inf), as `plan_cost`."""
-        perceived = self.perceived.reshape(-1)[flat]
-        prior = self.prior.reshape(-1)[flat]
+        """The planning weight of flat cell indices (blocked = inf), as `plan_cost`."""
+        return self._weights(
+            self.perceived.reshape(-1)[flat],
+            self.prior.reshape(-1)[flat],
+            self.lethal_odds.reshape(-1)[flat] > 0,
+        )
+
+    def _weights(self, perceived: NDArray, prior: NDArray, blocked: NDArray) -> NDArray:
         cost = np.where(
             np.isfinite(perceived),
             perceived,
             np.where(np.isfinite(prior), prior, self.default_cost),
         )
-        return np.where(perceived >= self.blocked_above, np.inf, cost)
+        weight = plan_weight(cost, self.objective, self.blocked_above)
+        return np.where(blocked, np.inf, weight)
 
     def _changed(self, before: NDArray, after: NDArray) -> None:
-        """Bump `version` (the planner re-plans on it) only if a planning cost changed."""
+        """Bump `version` (the planner re-plans on it) only if a planning weight changed."""
         if not np.array_equal(before, after):
             self.version += 1
 
     def mark_lethal(self, x: float, y: float) -> None:
         """What the operator reports after an intervention: this cell is impassable."""
         i, j = self.cell_of(x, y)
-        self.perceived[i, j] = COST_MAX
-        self.perceived_range[i, j] = 0.0
+        self.lethal_odds[i, j] = self.lethal_clamp
         self.version += 1
 
     def reveal(self, true_cost: NDArray, x: float, y: float, radius_m: float) -> None:
-        """Set perceived = truth within radius_m of (x, y) (an operator's guidance)."""
+        """Set perception to the truth within radius_m of (x, y) (an operator's guidance)."""
         i0, j0 = self.cell_of(x, y)
         reach = int(radius_m / self.resolution) + 1
         truth = block_max(true_cost, self.factor, COST_MAX)
@@ -125,26 +178,36 @@ class PlanningMap:
             max(i0 - reach, 0) : min(i0 + reach + 1, self.shape[0]),
             max(j0 - reach, 0) : min(j0 + reach + 1, self.shape[1]),
         ]
-        self.perceived[ii, jj] = truth[ii, jj]
-        self.perceived_range[ii, jj] = 0.0
+        lethal = truth[ii, jj] >= self.blocked_above
+        self.lethal_odds[ii, jj] = np.where(lethal, self.lethal_clamp, -self.lethal_clamp)
+        self.perceived[ii, jj] = np.where(lethal, np.nan, truth[ii, jj])
+        self.perceived_range[ii, jj] = np.where(lethal, np.inf, 0.0)
         self.version += 1
 
     def set_prior(
-        self, row0: int, col0: int, cost: NDArray[np.floating], confident: NDArray[np.bool_]
+        self,
+        row0: int,
+        col0: int,
+        mu: NDArray[np.floating],
+        sigma: NDArray[np.floating],
+        confident: NDArray[np.bool_],
     ) -> None:
-        """A prior patch on the scene grid at (row0, col0): planning cells wholly inside it
-        take its block maximum where every sub-cell is confident, else lose their prior."""
+        """A prior patch on the scene grid at (row0, col0): μ and σ_p (ln cost) and the
+        confidence mask (rows, cols). Planning cells wholly inside it take the block maximum
+        of exp(μ + risk_z·σ_p) where every sub-cell is confident, else lose their prior."""
         f = self.factor
         i0, j0 = max(-(-row0 // f), 0), max(-(-col0 // f), 0)
-        i1 = min((row0 + cost.shape[0]) // f, self.grid.height // f)
-        j1 = min((col0 + cost.shape[1]) // f, self.grid.width // f)
+        i1 = min((row0 + mu.shape[0]) // f, self.grid.height // f)
+        j1 = min((col0 + mu.shape[1]) // f, self.grid.width // f)
         if i1 <= i0 or j1 <= j0:
             return
         r0, c0 = i0 * f - row0, j0 * f - col0
-        block = cost[r0 : r0 + (i1 - i0) * f, c0 : c0 + (j1 - j0) * f]
-        ok = confident[r0 : r0 + (i1 - i0) * f, c0 : c0 + (j1 - j0) * f] & np.isfinite(block)
+        part = np.s_[r0 : r0 + (i1 - i0) * f, c0 : c0 + (j1 - j0) * f]
+        y = mu[part].astype(np.float64) + self.risk_z * sigma[part]
+        cost = np.clip(np.exp(np.minimum(y, np.log(COST_MAX))), COST_MIN, COST_MAX)
+        ok = confident[part] & np.isfinite(cost)
         shape = (i1 - i0, f, j1 - j0, f)
-        worst = np.where(ok, block, 0).reshape(shape).max(axis=(1, 3))
+        worst = np.where(ok, cost, 0).reshape(shape).max(axis=(1, 3))
         all_ok = ok.reshape(shape).all(axis=(1, 3))
         ii, jj = np.mgrid[i0:i1, j0:j1]
         flat = (ii * self.shape[1] + jj).ravel()
@@ -160,21 +223,16 @@ class PlanningMap:
     # --- planning -------------------------------------------------------------------------
 
     def plan_cost(self) -> NDArray[np.float64]:
-        """Cost per metre of each planning cell; inf = impassable."""
-        known = np.isfinite(self.perceived)
-        cost = np.where(
-            known,
-            self.perceived,
-            np.where(np.isfinite(self.prior), self.prior, self.default_cost),
-        ).astype(np.float64)
-        cost[known & (self.perceived >= self.blocked_above)] = np.inf
-        return cost
+        """Planning weight per metre of each planning cell (see `plan_weight`); inf =
+        impassable."""
+        return self._weights(self.perceived, self.prior, self.blocked)
 
     def plan(self, start: tuple[int, int], goal: tuple[int, int]) -> NDArray[np.int64] | None:
         """Planning cells (n, 2) of the least-cost path, None if there is none."""
         cost = self.plan_cost()
         if not np.isfinite(cost[start]):
-            cost[start] = COST_MAX  # standing on a cell believed impassable: leave it
+            # standing on a cell believed impassable: leave it
+            cost[start] = plan_weight(np.array(COST_MAX), self.objective, self.blocked_above)
         try:
             return least_cost_path(cost, start, goal, resolution=self.resolution).cells
         except (InvalidEndpoint, NoPath):

@@ -29,7 +29,9 @@ class InProcessClient:
 
     def prior(self, x: float, y: float, radius_m: float) -> PriorPatch:
         p, _ = prior_patch(self.service, self.mission, x, y, radius_m)
-        return PriorPatch(int(p.window.row_off), int(p.window.col_off), p.cost, p.confident)
+        return PriorPatch(
+            int(p.window.row_off), int(p.window.col_off), p.mu, p.sigma, p.confident
+        )
 
 
 class HttpClient:
@@ -69,5 +71,5 @@ class HttpClient:
         t = self.grid.transform
         col0 = round((gt[0] - t.c) / t.a)
         row0 = round((gt[3] - t.f) / t.e)
-        cost, confident = data[0].astype(np.float32), data[2] > 0.5
-        return PriorPatch(row0, col0, cost, confident)
+        mu = np.log(data[0].astype(np.float32))  # NaN where no features
+        return PriorPatch(row0, col0, mu, data[1].astype(np.float32), data[2] > 0.5)
