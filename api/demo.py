@@ -88,7 +88,7 @@ def run_demo(args: argparse.Namespace) -> int:
     print(f"driving {len(courses)} seeded courses (seed {args.seed}) in 3 modes …", flush=True)
     missions: list[str] = []
 
-    def new_client(course) -> HttpClient:
+    def new_client(course, learner: str | None) -> HttpClient:
         mission = service.create_mission(scene).id
         missions.append(mission)
         print(f"  course {course.index}: MOLL mission {mission} (watch it at {viewer})")

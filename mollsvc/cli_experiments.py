@@ -118,9 +118,12 @@ just before the pull: the model at every pull is the same as with a batch per ti
 ledger is order-independent), in a tenth of the transactions."""
 
 
-def _drive_moll(args, service: MissionService, name: str, world, every_s: float = 1e9):
-    """One MOLL mission driving seeded courses one after another for --minutes: its
-    learning curve (scored every `every_s` of driving) and id."""
+def _drive_moll(
+    args, service: MissionService, name: str, world, every_s: float = 1e9, learner=None
+):
+    """One MOLL mission (the service's default learner, or `learner`) driving seeded
+    courses one after another for --minutes: its learning curve (scored every `every_s` of
+    driving) and id."""
     from mollsvc.cli import UsageError
     from mollsvc.sim.learning_curve import moll_curve
 
@@ -136,6 +139,7 @@ def _drive_moll(args, service: MissionService, name: str, world, every_s: float 
         every_s=every_s,
         max_time_s=args.minutes * 60,
         params=EXPERIMENT_DRIVE,
+        hyper=Hyperparameters(learner=learner) if learner else None,
     )
 
 
@@ -155,13 +159,25 @@ def _cmd_table1(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UsageError(str(exc)) from None
 
-    def new_client(course) -> InProcessClient:
-        return InProcessClient(service, service.create_mission(name).id)
+    def new_client(course, learner: str | None) -> InProcessClient:
+        hyper = Hyperparameters(learner=learner) if learner else None
+        return InProcessClient(service, service.create_mission(name, hyper).id)
+
+    columns = {
+        "perception": ("perception", None),
+        **{
+            ("moll" if learner == args.learner else f"moll-{learner}"): ("moll", learner)
+            for learner in dict.fromkeys(["seed", args.learner])
+        },
+        "oracle": ("oracle", None),
+    }
 
     def log(line: str) -> None:
         print(line, file=sys.stderr, flush=True)
 
-    results = run_table1(world, courses, new_client, params=EXPERIMENT_DRIVE, log=log)
+    results = run_table1(
+        world, courses, new_client, columns=columns, params=EXPERIMENT_DRIVE, log=log
+    )
     report = {"scene": name, "seed": args.seed, **summary(results, courses)}
     out = _out(args)
     path = write_report(report, out)
@@ -213,17 +229,28 @@ def _cmd_learning_curve(args: argparse.Namespace) -> int:
         predicted = lc.hand_trained_log_cost(training, features, table, args.seed)
         report["hand_trained_mae"] = lc.mae(predicted, truth, everywhere)
         report["hand_trained_scenes"] = [img for img, _ in args.train]
-    curve, mission = _drive_moll(args, service, name, world, args.every)
+    curve, mission = _drive_moll(args, service, name, world, args.every, args.learner)
     report.update(
+        learner=args.learner,
         mission=mission,
         times_s=curve.times_s,
         moll_mae=curve.moll_mae,
         unsensed_cells=curve.unsensed_cells,
     )
+    seed_curve = None
+    if args.learner != "seed":
+        seed_curve, report["seed_mission"] = _drive_moll(
+            args, service, name, world, args.every, "seed"
+        )
+        report["moll_seed_mae"] = seed_curve.moll_mae
     if report["hand_trained_mae"] is not None:
         report["moll_below_hand_trained_after_s"] = lc.first_time_below(
             curve, report["hand_trained_mae"]
         )
+        if seed_curve is not None:
+            report["moll_seed_below_hand_trained_after_s"] = lc.first_time_below(
+                seed_curve, report["hand_trained_mae"]
+            )
     out = _out(args)
     (out / f"{name}-learning-curve.json").write_text(json.dumps(report, indent=1))
     lc.plot_curve(report, out / f"{name}-learning-curve.png")
@@ -242,8 +269,12 @@ def _cmd_learning_curve(args: argparse.Namespace) -> int:
             "  MOLL below the hand-trained map after "
             + (f"{below / 60:.1f} min" if below is not None else "— (not within the run)")
         )
-    for t, m in zip(curve.times_s, curve.moll_mae, strict=True):
-        print(f"  {t / 60:5.1f} min  MOLL {m:.3f}")
+    seed_mae = report.get("moll_seed_mae", [None] * len(curve.times_s))
+    for t, m, m0 in zip(curve.times_s, curve.moll_mae, seed_mae, strict=True):
+        print(
+            f"  {t / 60:5.1f} min  MOLL ({args.learner}) {m:.3f}"
+            + (f"   MOLL (seed) {m0:.3f}" if m0 is not None else "")
+        )
     print(f"results: {out}/{name}-learning-curve.json, .png")
     return 0
 
@@ -380,6 +411,17 @@ def _plot_selection(report: dict, path: Path) -> None:
         ax.legend(fontsize=8)
 
 
+def _learner_option(p: argparse.ArgumentParser) -> None:
+    from mollsvc.learning import LEARNERS
+
+    p.add_argument(
+        "--learner",
+        choices=LEARNERS,
+        default="experts",
+        help="MOLL's learner (the seed's linear model is always driven too, for comparison)",
+    )
+
+
 def _scene_options(p: argparse.ArgumentParser) -> None:
     scene = p.add_argument_group("labelled scene (default: the bundled sample)")
     scene.add_argument("--image", help="imagery")
@@ -404,6 +446,7 @@ def add_experiment_commands(
     )
     _scene_options(p)
     p.add_argument("--courses", type=int, default=10)
+    _learner_option(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--min-distance", type=float, default=150.0, help="m")
     p.add_argument("--max-distance", type=float, default=float("inf"), help="m")
@@ -425,6 +468,7 @@ def add_experiment_commands(
         "baseline; repeat for more",
     )
     p.add_argument("--minutes", type=float, default=10.0, help="driving time (min)")
+    _learner_option(p)
     p.add_argument("--every", type=float, default=20.0, help="score every … s of driving")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--min-distance", type=float, default=150.0, help="course length ≥ (m)")

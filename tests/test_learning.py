@@ -17,6 +17,7 @@ from sklearn.linear_model import ARDRegression, BayesianRidge
 from mollsvc.learning import (
     BayesianLinearModel,
     EvidenceProfile,
+    FeatureMap,
     SufficientStats,
     ard,
     fuse,
@@ -398,3 +399,45 @@ def test_model_serialisation_round_trips_exactly_through_npz(alpha):
     back.unlearn(X, y).learn(X[::3], y[::3])
     model.unlearn(X, y).learn(X[::3], y[::3])
     np.testing.assert_array_equal(back.stats.G, model.stats.G)
+
+
+# --- per-cluster experts ---------------------------------------------------------------
+
+
+def test_experts_posterior_equals_one_independent_regression_per_mixture_component():
+    """With an isotropic prior the experts' Gram matrix is block diagonal, so the one
+    regression on the expanded features equals a separate regression per component on the
+    rows where that component's membership is largest."""
+    rng = np.random.default_rng(11)
+    X, y, _ = make_data(400, 5, seed=12)
+    members = rng.dirichlet(np.ones(3), 400) * 2 - 1  # rescaled memberships in [-1, 1]
+    stack = np.hstack([X, members])
+    names = ("const", "a", "b", "c", "d", "gmm_0", "gmm_1", "gmm_2")
+    fmap = FeatureMap(names, learner="experts")
+    assert fmap.dim == 8 * 3 and fmap.weight_names[:3] == [
+        "const@gmm_0",
+        "const@gmm_1",
+        "const@gmm_2",
+    ]
+    alpha, sigma_l, sigma_g = 0.6, 0.3, 0.2
+    model = BayesianLinearModel(fmap.dim, alpha=alpha, sigma_l=sigma_l, sigma_g=sigma_g)
+    model.learn(fmap(stack), y)
+    mu, sd = model.predict(fmap(stack))
+    winner = np.argmax(members, axis=1)
+    for j in range(3):
+        rows = winner == j
+        ref = BayesianLinearModel(8, alpha=alpha, sigma_l=sigma_l, sigma_g=sigma_g)
+        ref.learn(stack[rows], y[rows])
+        np.testing.assert_allclose(model.posterior().mean[j::3], ref.posterior().mean, atol=1e-10)
+        ref_mu, ref_sd = ref.predict(stack[rows])
+        np.testing.assert_allclose(mu[rows], ref_mu, atol=1e-10)
+        np.testing.assert_allclose(sd[rows], ref_sd, atol=1e-10)
+
+
+def test_the_seed_feature_map_selects_the_used_bands_and_experts_need_memberships():
+    stack = np.arange(12.0).reshape(3, 4)
+    fmap = FeatureMap(("a", "b", "c", "gmm_0"), used=("c", "a"))
+    np.testing.assert_array_equal(fmap(stack), stack[:, [2, 0]])
+    assert fmap.dim == 2 and fmap.weight_names == ["c", "a"]
+    with pytest.raises(ValueError, match="membership"):
+        FeatureMap(("a", "b"), learner="experts")

@@ -303,3 +303,53 @@ def test_an_alignment_offset_reads_the_features_of_the_shifted_cells(mission_sce
     window = Window(90, 90, 60, 60)
     pred = service.predict(mission, window)
     check_prediction(pred, stats, HYPER, window_features(shifted, window))
+
+
+def test_an_experts_mission_predicts_the_closed_form_posterior_of_per_component_features(
+    mission_scene, tmp_path
+):
+    """The ledger by hand, each example's features expanded by hand (feature b of
+    component j at weight b·c + j, where j is the largest membership), then the dense
+    posterior: the service's prediction matches it."""
+    data_dir, scene = mission_scene
+    service = MissionService(SceneStore(data_dir), MissionStore(f"sqlite:///{tmp_path}/m.db"))
+    fs_id = scene.manifest["default_feature_set"]
+    features = feature_raster(scene, fs_id)
+    names = service.featuresets.load(fs_id).names
+    grid, k = Grid.of(scene), features.shape[-1]
+    members = [i for i, n in enumerate(names) if n.startswith("gmm_")]
+    c = len(members)
+    hyper = Hyperparameters(alpha=0.8, sigma_l=0.4, sigma_g=0.3, learner="experts")
+    mission = service.create_mission(scene.name, hyper).id
+    log = random_log(grid, 300, seed=61, rows=(20, 300), cols=(30, 400), max_range=8.0)
+    log.cost = labels_from_features(features, log, grid, 61)
+    for b in log.batches([150, 150], "e"):
+        service.ingest(mission, b)
+
+    def by_hand(X: np.ndarray) -> np.ndarray:
+        out = np.zeros((len(X), k * c))
+        for i, x in enumerate(X):
+            j = int(np.argmax(x[members]))
+            for band in range(k):
+                out[i, band * c + j] = x[band]
+        return out
+
+    ledger = reference_examples(grid, log, hyper.max_range_m, hyper.range_bucket_m)
+    cells = np.array(sorted(ledger), np.int64)
+    y = np.array([np.mean(ledger[cell][1]) for cell in cells])
+    X = features.reshape(-1, k)[cells]
+    ok = np.isfinite(X).all(axis=1)
+    Phi = by_hand(X[ok])
+    s2 = hyper.sigma_l**2 + hyper.sigma_g**2
+    V = np.linalg.inv(hyper.alpha * np.eye(k * c) + Phi.T @ Phi / s2)
+    beta = V @ Phi.T @ y[ok] / s2
+    window = Window(150, 100, 60, 40)
+    Xw = window_features(features, window).reshape(-1, k)
+    pred = service.predict(mission, window)
+    valid = np.isfinite(Xw).all(axis=1)
+    Pw = by_hand(Xw[valid])
+    mu = Pw @ beta
+    sigma = np.sqrt(hyper.sigma_l**2 + np.einsum("ij,jk,ik->i", Pw, V, Pw))
+    np.testing.assert_allclose(pred.mu.reshape(-1)[valid], mu, rtol=1e-5, atol=MU_ATOL)
+    np.testing.assert_allclose(pred.sigma.reshape(-1)[valid], sigma, rtol=1e-5, atol=1e-5)
+    assert len(service.summary(mission)["weights"]) == k * c

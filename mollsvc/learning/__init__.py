@@ -3,11 +3,14 @@
 from mollsvc.learning.ard import ARDResult, ard
 from mollsvc.learning.blr import BayesianLinearModel, Posterior, SufficientStats, fuse
 from mollsvc.learning.evidence import EvidenceProfile, log_evidence, prior_precision
+from mollsvc.learning.expansion import LEARNERS, FeatureMap
 
 __all__ = [
+    "LEARNERS",
     "ARDResult",
     "BayesianLinearModel",
     "EvidenceProfile",
+    "FeatureMap",
     "Posterior",
     "SufficientStats",
     "ard",

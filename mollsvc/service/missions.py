@@ -22,7 +22,15 @@ from rasterio.windows import Window
 from mollsvc.costs import from_log_cost, to_log_cost, valid_cost_mask
 from mollsvc.errors import IncompatibleFeatureSet, InvalidParameters, InvalidSamples
 from mollsvc.features import FeatureSet
-from mollsvc.learning import ARDResult, BayesianLinearModel, Posterior, SufficientStats, ard
+from mollsvc.learning import (
+    LEARNERS,
+    ARDResult,
+    BayesianLinearModel,
+    FeatureMap,
+    Posterior,
+    SufficientStats,
+    ard,
+)
 from mollsvc.ledger import CellExamples, LedgerPolicy, merge
 from mollsvc.service.features import feature_layer_name
 from mollsvc.service.scenes import FeatureSetRegistry
@@ -48,7 +56,9 @@ class Hyperparameters:
     sigma_l: model noise σ_l; sigma_g: perception label noise σ_g;
     max_range_m / range_bucket_m: the ledger policy (metres);
     confidence_sigma: predictions with σ_p below this are confident;
-    features: the names of the feature-set bands the model uses (None: all of them).
+    features: the names of the feature-set bands the model uses (None: all of them);
+    learner: what its weights multiply, one of `mollsvc.learning.LEARNERS` ("seed": the
+    bands themselves; "experts": one linear model per mixture component).
     """
 
     alpha: float | list[float] = 0.1
@@ -58,6 +68,7 @@ class Hyperparameters:
     range_bucket_m: float = 0.5
     confidence_sigma: float = 1.0
     features: list[str] | None = None
+    learner: str = "seed"
 
     def __post_init__(self) -> None:
         alphas = np.atleast_1d(np.asarray(self.alpha, np.float64))
@@ -68,12 +79,14 @@ class Hyperparameters:
             "max_range_m": math.isfinite(self.max_range_m) and self.max_range_m > 0,
             "range_bucket_m": math.isfinite(self.range_bucket_m) and self.range_bucket_m > 0,
             "confidence_sigma": self.confidence_sigma > 0,
+            "learner": self.learner in LEARNERS,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
             raise InvalidParameters(
                 f"invalid {', '.join(bad)}: alpha must be > 0, sigma_l and sigma_g >= 0 "
-                "(not both 0), max_range_m, range_bucket_m and confidence_sigma > 0"
+                "(not both 0), max_range_m, range_bucket_m and confidence_sigma > 0, learner "
+                f"one of {', '.join(LEARNERS)}"
             )
         if self.sigma_l == 0 and self.sigma_g == 0:
             raise InvalidParameters("sigma_l and sigma_g cannot both be 0")
@@ -211,7 +224,10 @@ class MissionService:
                     f"features must be distinct names of the feature set; unknown: "
                     f"{', '.join(unknown) or 'none'}; available: {', '.join(names)}"
                 )
-        k = len(hyper.features) if hyper.features is not None else len(names)
+        try:
+            k = _feature_map(names, hyper).dim
+        except ValueError as exc:
+            raise InvalidParameters(str(exc)) from None
         alpha = hyper.alpha
         if isinstance(alpha, list) and len(alpha) != k:
             raise InvalidParameters(f"alpha has {len(alpha)} values; the feature set has {k}")
@@ -264,8 +280,12 @@ class MissionService:
         return self.featuresets.load(record.featureset_id)
 
     def feature_names(self, record: MissionRecord) -> list[str]:
-        """The names of the features the mission's model uses, in weight order."""
-        return self.hyper(record).features or list(self.featureset(record).names)
+        """The names of the mission's weights, in order."""
+        return self.feature_map(record).weight_names
+
+    def feature_map(self, record: MissionRecord) -> FeatureMap:
+        """Stack rows → what the mission's weights multiply."""
+        return _feature_map(self.featureset(record).names, self.hyper(record))
 
     def bands(self, record: MissionRecord) -> np.ndarray | None:
         """Indices of the mission's features among the stack's bands (None: all)."""
@@ -286,17 +306,17 @@ class MissionService:
         featureset_id: str,
         cells: np.ndarray,
         offset: tuple[float, float],
-        bands: np.ndarray | None = None,
+        fmap: FeatureMap | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Features (m, k) float64 of vehicle-frame cells under `offset` (only `bands`, if
-        given), and validity (m,)."""
+        """Features (m, k) float64 of vehicle-frame cells under `offset` (mapped by `fmap`,
+        if given), and validity (m,)."""
         reader = scene.reader(feature_layer_name(featureset_id))
         rows, cols = np.divmod(np.asarray(cells, np.int64), scene.grid.width)
         d_row, d_col = shift_cells(*offset, scene.grid.resolution)
         values = reader.gather(rows + d_row, cols + d_col)
         valid = ~np.ma.getmaskarray(values).any(axis=1)
         X = np.ma.getdata(values).astype(np.float64)
-        return (X if bands is None else X[:, bands]), valid
+        return (X if fmap is None else fmap(X)), valid
 
     def rebuild_stats(
         self,
@@ -315,7 +335,7 @@ class MissionService:
                 record.featureset_id,
                 rows.cells,
                 offset or (record.offset_x, record.offset_y),
-                self.bands(record),
+                self.feature_map(record),
             )
             if valid.any():
                 stats.learn(X[valid], rows.y[valid])
@@ -417,7 +437,7 @@ class MissionService:
                 record.featureset_id,
                 cells,
                 (record.offset_x, record.offset_y),
-                self.bands(record),
+                self.feature_map(record),
             )
             # cells whose imagery (under the offset) has no features cannot be learned
             rejected["outside_scene"] += int((~has_features).sum())
@@ -499,7 +519,7 @@ class MissionService:
             (record.offset_x, record.offset_y),
             self.hyper(record).confidence_sigma,
             record.version,
-            self.bands(record),
+            self.feature_map(record),
         )
 
     # --- what the vehicle did (GeoJSON, lon/lat WGS84 per RFC 7946) -----------------------
@@ -600,6 +620,7 @@ class MissionService:
                 "sigma_l": np.float64(model.sigma_l),
                 "confidence_sigma": np.float64(self.hyper(record).confidence_sigma),
                 "bands": np.arange(n_bands) if bands is None else bands,
+                "learner": np.int64(LEARNERS.index(self.hyper(record).learner)),
             },
         )
         return snapshot_id
@@ -614,6 +635,12 @@ class MissionService:
                 f"{scene_name!r} has {', '.join(self._scene_featuresets(scene)) or 'none'}"
             )
         model = FrozenModel(Posterior(arrays["mean"], arrays["chol"]), float(arrays["sigma_l"]))
+        stack = self.featuresets.load(meta["featureset_id"]).names
+        fmap = FeatureMap(
+            tuple(stack),
+            tuple(stack[int(i)] for i in arrays.get("bands", range(len(stack)))),
+            LEARNERS[int(arrays.get("learner", 0))],
+        )
         return predict_window(
             scene,
             meta["featureset_id"],
@@ -622,7 +649,7 @@ class MissionService:
             (0.0, 0.0),
             float(arrays["confidence_sigma"]),
             meta["version"],
-            arrays.get("bands"),
+            fmap,
         )
 
 
@@ -644,24 +671,27 @@ def predict_window(
     offset: tuple[float, float],
     confidence_sigma: float,
     version: int,
-    bands: np.ndarray | None = None,
+    fmap: FeatureMap,
 ) -> Prediction:
     """Prediction on `window` of the scene grid, features read through the paging cache;
-    `bands`: the indices of the stack bands the model uses (None: all)."""
+    `fmap`: stack rows → what the model's weights multiply."""
     d_row, d_col = shift_cells(*offset, scene.grid.resolution)
     shifted = Window(window.col_off + d_col, window.row_off + d_row, window.width, window.height)
     values = scene.reader(feature_layer_name(featureset_id)).read_values(shifted)
-    if bands is not None:
-        values = values[bands]
-    valid = ~np.ma.getmaskarray(values).any(axis=0)
+    valid = ~np.ma.getmaskarray(values)[fmap.bands].any(axis=0)
     k, rows, cols = values.shape
-    X = np.ascontiguousarray(np.moveaxis(np.ma.getdata(values), 0, -1).reshape(-1, k))
-    mu, sigma = model.predict(X)
+    X = np.moveaxis(np.ma.getdata(values), 0, -1).reshape(-1, k)
+    mu, sigma = model.predict(np.ascontiguousarray(fmap(X)))
     mu = mu.reshape(rows, cols).astype(np.float32)
     sigma = sigma.reshape(rows, cols).astype(np.float32)
     cost = np.where(valid, from_log_cost(mu), np.nan).astype(np.float32)
     sigma = np.where(valid, sigma, np.nan).astype(np.float32)
     return Prediction(window, cost, sigma, valid & (sigma < confidence_sigma), version, mu)
+
+
+def _feature_map(stack_names: list[str] | tuple[str, ...], hyper: Hyperparameters) -> FeatureMap:
+    used = None if hyper.features is None else tuple(hyper.features)
+    return FeatureMap(tuple(stack_names), used, hyper.learner)
 
 
 def _rows_features(feature_of: dict, rows: CellExamples) -> np.ndarray:

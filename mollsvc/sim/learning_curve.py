@@ -21,7 +21,7 @@ from mollsvc.costs import to_log_cost
 from mollsvc.learning import SufficientStats
 from mollsvc.plots import png_figure
 from mollsvc.service.features import feature_layer_name
-from mollsvc.service.missions import MissionService
+from mollsvc.service.missions import Hyperparameters, MissionService
 from mollsvc.sim.courses import Course
 from mollsvc.sim.drive import DriveParams, drive
 from mollsvc.sim.perception import Perception, Sensor
@@ -117,10 +117,12 @@ def moll_curve(
     max_time_s: float = 600.0,
     params: DriveParams | None = None,
     perception: Perception | None = None,
+    hyper: Hyperparameters | None = None,
 ) -> tuple[Curve, str]:
     """MOLL's MAE on not-yet-sensed cells every `every_s` of driving, over the courses
-    driven one after another by one mission until `max_time_s`; and the mission id."""
-    mission = service.create_mission(scene).id
+    driven one after another by one mission (learning with `hyper`) until `max_time_s`;
+    and the mission id."""
+    mission = service.create_mission(scene, hyper).id
     client = InProcessClient(service, mission)
     sensor = Sensor(world, perception or Perception())
     sensed = np.zeros(world.grid.shape, bool)
@@ -178,7 +180,9 @@ def first_time_below(curve: Curve, level: float) -> float | None:
 def plot_curve(report: dict, path) -> None:
     with png_figure(path, (6.4, 4.2)) as (_fig, ax):
         minutes = np.asarray(report["times_s"]) / 60.0
-        ax.plot(minutes, report["moll_mae"], "-o", ms=3, label="MOLL online")
+        ax.plot(minutes, report["moll_mae"], "-o", ms=3, label=f"MOLL online ({report['learner']})")
+        if "moll_seed_mae" in report:
+            ax.plot(minutes, report["moll_seed_mae"], "-o", ms=3, label="MOLL online (seed)")
         if report.get("hand_trained_mae") is not None:
             ax.axhline(report["hand_trained_mae"], color="C1", ls="--", label="hand-trained MLP")
         ax.axhline(report["oracle_mae"], color="C2", ls=":", label="oracle batch fit (linear)")

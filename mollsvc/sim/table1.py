@@ -1,10 +1,10 @@
 """Table 1: perception-only vs MOLL vs the oracle prior on the same seeded courses.
 
 For every course each mode drives from the same start to the same goal with the same
-perception noise seed; MOLL learns from scratch on a fresh mission (no prior training).
-Reported per course and as medians: time (s), distance (m), average speed (m/s),
-interventions, and MOLL's share of the oracle's time gain,
-(T_perception − T_moll) / (T_perception − T_oracle).
+perception noise seed; MOLL learns from scratch on a fresh mission (no prior training),
+once per learner configuration (columns "moll" and "moll-<learner>"). Reported per course
+and as medians: time (s), distance (m), average speed (m/s), interventions, and each MOLL
+column's share of the oracle's time gain, (T_perception − T_moll) / (T_perception − T_oracle).
 """
 
 from __future__ import annotations
@@ -29,20 +29,23 @@ Log = Callable[[str], None]
 def run_table1(
     world: World,
     courses: list[Course],
-    new_client: Callable[[Course], PriorClient],
+    new_client: Callable[[Course, str], PriorClient],
     *,
-    modes: tuple[str, ...] = MODES,
+    columns: dict[str, tuple[str, str | None]] | None = None,
     params: DriveParams | None = None,
     perception: Perception | None = None,
     log: Log | None = None,
 ) -> dict[int, dict[str, RunResult]]:
-    """Drive every course in every mode; `new_client(course)` gives MOLL a fresh mission."""
+    """Drive every course in every column: name → (mode, learner); default one column per
+    mode, "moll" with the service's default learner (learner None). `new_client(course,
+    learner)` gives MOLL a fresh mission."""
+    columns = columns or {m: (m, None) for m in MODES}
     out: dict[int, dict[str, RunResult]] = {}
     for course in courses:
         out[course.index] = {}
-        for mode in modes:
+        for name, (mode, learner) in columns.items():
             started = time.perf_counter()
-            client = new_client(course) if mode == "moll" else None
+            client = new_client(course, learner) if mode == "moll" else None
             result = drive(
                 world,
                 course.start,
@@ -53,10 +56,10 @@ def run_table1(
                 perception=perception,
                 seed=course.index,
             )
-            out[course.index][mode] = result
+            out[course.index][name] = result
             if log is not None:
                 log(
-                    f"course {course.index} ({course.length_m:.0f} m) {mode:<10} "
+                    f"course {course.index} ({course.length_m:.0f} m) {name:<12} "
                     f"{result.time_s:7.1f} s {result.distance_m:7.1f} m "
                     f"{result.interventions} interventions"
                     f"{'' if result.finished else ' (unfinished)'} "
@@ -67,6 +70,11 @@ def run_table1(
 
 MIN_ORACLE_GAIN = 0.02
 """Below this fraction of the perception-only time the oracle's gain is noise: no share."""
+
+
+def moll_columns(names) -> list[str]:
+    """The MOLL columns among column names."""
+    return [n for n in names if n == "moll" or n.startswith("moll-")]
 
 
 def moll_share(t_perception: float, t_moll: float, t_oracle: float) -> float | None:
@@ -90,10 +98,11 @@ def summary(results: dict[int, dict[str, RunResult]], courses: list[Course]) -> 
             "straight_m": round(c.length_m, 1),
             **{m: r.to_dict() for m, r in runs.items()},
         }
-        if {"perception", "moll", "oracle"} <= runs.keys():
-            row["moll_share_of_oracle_gain"] = moll_share(
-                runs["perception"].time_s, runs["moll"].time_s, runs["oracle"].time_s
-            )
+        if {"perception", "oracle"} <= runs.keys():
+            for m in moll_columns(runs):
+                row[f"{m}_share_of_oracle_gain"] = moll_share(
+                    runs["perception"].time_s, runs[m].time_s, runs["oracle"].time_s
+                )
         per_course.append(row)
     modes = list(next(iter(results.values())).keys()) if results else []
     medians = {}
@@ -107,21 +116,21 @@ def summary(results: dict[int, dict[str, RunResult]], courses: list[Course]) -> 
             "finished": int(sum(r.finished for r in rs)),
         }
     out = {"courses": per_course, "median": medians}
-    if {"perception", "moll", "oracle"} <= medians.keys():
+    if {"perception", "oracle"} <= medians.keys():
         med = medians
-        out["median"]["moll_share_of_oracle_gain"] = moll_share(
-            med["perception"]["time_s"], med["moll"]["time_s"], med["oracle"]["time_s"]
-        )
-        out["median"]["moll_time_change"] = (
-            med["moll"]["time_s"] / med["perception"]["time_s"] - 1.0
-        )
+        for m in moll_columns(list(medians)):
+            med[m]["share_of_oracle_gain"] = moll_share(
+                med["perception"]["time_s"], med[m]["time_s"], med["oracle"]["time_s"]
+            )
+            for key in ("time_s", "distance_m"):
+                med[m][f"{key[:-2]}_change"] = med[m][key] / med["perception"][key] - 1.0
     return out
 
 
 def format_table(report: dict) -> str:
     """The medians as a text table (time, distance, speed, interventions per mode)."""
     med = report["median"]
-    modes = [m for m in MODES if m in med]
+    modes = list(med)
     head = f"{'':<22}" + "".join(f"{m:>14}" for m in modes)
     lines = [head]
     for key, label, fmt in (
@@ -132,17 +141,20 @@ def format_table(report: dict) -> str:
         ("finished", "finished", "{:14d}"),
     ):
         lines.append(f"{label:<22}" + "".join(fmt.format(med[m][key]) for m in modes))
-    if "moll_time_change" in med:
-        share = med["moll_share_of_oracle_gain"]
+    if {"perception", "oracle"} <= med.keys():
         oracle = med["oracle"]["time_s"] / med["perception"]["time_s"] - 1.0
-        lines.append(
-            f"time vs perception-only: MOLL {med['moll_time_change']:+.0%}, oracle {oracle:+.0%}; "
-            + (
-                f"MOLL's share of the oracle's gain {share:.0%}"
-                if share is not None
-                else f"the oracle gains < {MIN_ORACLE_GAIN:.0%} here: no share"
+        lines.append(f"time vs perception-only: oracle {oracle:+.0%}")
+        for m in moll_columns(modes):
+            share = med[m]["share_of_oracle_gain"]
+            lines.append(
+                f"  {m}: time {med[m]['time_change']:+.0%}, distance "
+                f"{med[m]['distance_change']:+.0%}; "
+                + (
+                    f"share of the oracle's gain {share:.0%}"
+                    if share is not None
+                    else f"the oracle gains < {MIN_ORACLE_GAIN:.0%} here: no share"
+                )
             )
-        )
     return "\n".join(lines)
 
 
@@ -167,7 +179,12 @@ def plot_course(
 
     with png_figure(path, (7, 7)) as (_fig, ax):
         ax.imshow(image, extent=(left, right, bottom, top))
-        colours = {"perception": "#ff3b1f", "moll": "#00c8ff", "oracle": "#ffe100"}
+        colours = {
+            "perception": "#ff3b1f",
+            "moll": "#00c8ff",
+            "moll-seed": "#c04cff",
+            "oracle": "#ffe100",
+        }
         tracks = np.vstack([r.track for r in runs.values()])
         pad = 30.0
         (x0, y0), (x1, y1) = np.nanmin(tracks, axis=0) - pad, np.nanmax(tracks, axis=0) + pad

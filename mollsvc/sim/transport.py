@@ -29,9 +29,7 @@ class InProcessClient:
 
     def prior(self, x: float, y: float, radius_m: float) -> PriorPatch:
         p, _ = prior_patch(self.service, self.mission, x, y, radius_m)
-        return PriorPatch(
-            int(p.window.row_off), int(p.window.col_off), p.mu, p.sigma, p.confident
-        )
+        return PriorPatch(int(p.window.row_off), int(p.window.col_off), p.mu, p.sigma, p.confident)
 
 
 class HttpClient:

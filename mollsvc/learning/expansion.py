@@ -1,0 +1,84 @@
+"""What a mission's weights multiply: the feature-set bands it uses, as they are or expanded
+into per-cluster experts (pure arrays).
+
+- "seed": the model is linear in the selected bands (the method as first proposed).
+- "experts": every selected band times the one-hot indicator of the mixture component
+  whose membership band (`gmm_*`) is largest at that cell — one linear model per
+  component, still one exact Bayesian linear regression (k·c weights, c components), so
+  learning, unlearning, evidence and the posterior stay closed-form.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+from numpy.typing import NDArray
+
+LEARNERS = ("seed", "experts")
+CLUSTER_PREFIX = "gmm_"
+
+
+@dataclass(frozen=True)
+class FeatureMap:
+    """stack_names: the band names of the feature stack; used: the names the model uses
+    (None: all, in stack order); learner: one of LEARNERS."""
+
+    stack_names: tuple[str, ...]
+    used: tuple[str, ...] | None = None
+    learner: str = "seed"
+
+    def __post_init__(self) -> None:
+        if self.learner not in LEARNERS:
+            raise ValueError(f"learner must be one of {LEARNERS}, got {self.learner!r}")
+        if self.learner == "experts" and not len(self.clusters):
+            raise ValueError(
+                f"the experts learner needs mixture membership bands ({CLUSTER_PREFIX}*) "
+                "among the features used"
+            )
+
+    @cached_property
+    def bands(self) -> NDArray[np.int64]:
+        """Indices (k,) of the used bands in the stack."""
+        if self.used is None:
+            return np.arange(len(self.stack_names))
+        return np.array([self.stack_names.index(n) for n in self.used], np.int64)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """Names (k,) of the used bands."""
+        return tuple(self.stack_names[i] for i in self.bands)
+
+    @cached_property
+    def clusters(self) -> NDArray[np.int64]:
+        """Columns (c,) of the used bands that are mixture memberships."""
+        return np.array(
+            [i for i, n in enumerate(self.names) if n.startswith(CLUSTER_PREFIX)], np.int64
+        )
+
+    @property
+    def dim(self) -> int:
+        """Number of weights."""
+        k = len(self.bands)
+        return k if self.learner == "seed" else k * len(self.clusters)
+
+    @property
+    def weight_names(self) -> list[str]:
+        """One name per weight: the band, and for experts "band@component"."""
+        if self.learner == "seed":
+            return list(self.names)
+        parts = [self.names[j] for j in self.clusters]
+        return [f"{n}@{p}" for n in self.names for p in parts]
+
+    def __call__(self, stack_rows: NDArray) -> NDArray:
+        """Stack rows (m, K) (every band of the stack) → what the weights multiply
+        (m, dim), in the input's float dtype."""
+        X = np.asarray(stack_rows)[:, self.bands]
+        if self.learner == "seed":
+            return X
+        c = len(self.clusters)
+        winner = np.argmax(X[:, self.clusters], axis=1)
+        out = np.zeros((len(X), X.shape[1], c), X.dtype)
+        out[np.arange(len(X)), :, winner] = X
+        return out.reshape(len(X), -1)
