@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -21,6 +22,7 @@ from mollsvc.service.missions import Hyperparameters, MissionService
 from mollsvc.service.scenes import ingest, register_sample_scene
 from mollsvc.sim.courses import draw_courses
 from mollsvc.sim.drive import DriveParams
+from mollsvc.sim.planner import OBJECTIVES
 from mollsvc.sim.table1 import format_table, plot_course, run_table1, summary, write_report
 from mollsvc.sim.transport import InProcessClient
 from mollsvc.sim.world import load_classes, read_legend, sample_world, world_from_classes
@@ -175,10 +177,14 @@ def _cmd_table1(args: argparse.Namespace) -> int:
     def log(line: str) -> None:
         print(line, file=sys.stderr, flush=True)
 
-    results = run_table1(
-        world, courses, new_client, columns=columns, params=EXPERIMENT_DRIVE, log=log
-    )
-    report = {"scene": name, "seed": args.seed, **summary(results, courses)}
+    params = replace(EXPERIMENT_DRIVE, objective=args.objective)
+    results = run_table1(world, courses, new_client, columns=columns, params=params, log=log)
+    report = {
+        "scene": name,
+        "seed": args.seed,
+        "objective": args.objective,
+        **summary(results, courses),
+    }
     out = _out(args)
     path = write_report(report, out)
     for c in courses:
@@ -447,6 +453,12 @@ def add_experiment_commands(
     _scene_options(p)
     p.add_argument("--courses", type=int, default=10)
     _learner_option(p)
+    p.add_argument(
+        "--objective",
+        choices=OBJECTIVES,
+        default=DriveParams().objective,
+        help="what the planner minimises: cost × distance, or the time at the speed model",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--min-distance", type=float, default=150.0, help="m")
     p.add_argument("--max-distance", type=float, default=float("inf"), help="m")

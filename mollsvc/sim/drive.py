@@ -76,7 +76,7 @@ class DriveParams:
     replan_s: float = 2.0
     planning_resolution_m: float = 1.0
     default_cost: float = 48.0
-    objective: str = "time"
+    objective: str = "cost"
     risk_z: float = 0.0
     goal_radius_m: float = 2.0
     stuck_s: float = 120.0

@@ -8,25 +8,32 @@ its scene cells' costs (conservative: one lethal scene cell blocks the block). L
    passable one subtracts `lethal_miss`, clamped to ±`lethal_clamp`), so one misread
    cannot clear an obstacle seen many times (nor block open ground); and the passable
    cost from the closest-range passable reading;
-2. prior — the mission's prior where it is confident (or the true map, for the oracle),
-   as exp(μ + z·σ_p) for a risk weight z;
+2. prior — the mission's prior where it is confident (or the true map, for the oracle):
+   the expected planning weight under the predictive N(μ, σ_p²) of ln cost — with the
+   probability P_L that the cell is impassable (ln cost ≥ ln `blocked_above`) it weighs
+   as an impassable prediction, otherwise as the cost exp(μ + z·σ_p) for a risk weight z;
 3. default_cost — everywhere else (what a vehicle without a prior assumes).
 Cells whose log-odds is > 0 are impassable; the prior never blocks (a prediction can be
 wrong), it only makes cells expensive.
 
-The planner minimises `objective`: "time" — seconds per metre at the speed model's speed
-for the cost (`mollsvc.costs.speed_mps`), which is what the vehicle spends; or "cost" —
-the distance-ratio cost itself (the seed's cost × distance). Under "time" a prior at or
-above `blocked_above` (predicted impassable) keeps its cost-ratio weight in road seconds,
-a deterrent, not a block.
+The planner minimises `objective`: "cost" — the distance-ratio cost itself (cost ×
+distance, the seed's); or "time" — seconds per metre at the speed model's speed for the
+cost (`mollsvc.costs.speed_mps`), what the vehicle spends if the map is right. Under
+"time" a cost at or above `blocked_above` (predicted impassable) keeps its cost-ratio
+weight in road seconds, a deterrent, not a block. "cost" is the default: under "time"
+trees (crawling, 9.6× open ground instead of 208×) become worth cutting through, and a
+vehicle led into them by an uncertain prior crawls while its plans change (measured:
+no-progress interventions on the Chesapeake patch; README).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.special import ndtr
 
 from mollsvc.costs import COST_MAX, COST_MIN, ROAD_SPEED_MPS, speed_mps
 from mollsvc.planning import InvalidEndpoint, NoPath, least_cost_path
@@ -67,7 +74,7 @@ class PlanningMap:
     factor: int
     default_cost: float = 48.0
     blocked_above: float = 30000.0
-    objective: str = "time"
+    objective: str = "cost"
     risk_z: float = 0.0
     lethal_hit: float = 3.0
     lethal_miss: float = 1.0
@@ -75,7 +82,8 @@ class PlanningMap:
     perceived: NDArray[np.float32] = field(init=False)
     perceived_range: NDArray[np.float32] = field(init=False)
     lethal_odds: NDArray[np.float32] = field(init=False)
-    prior: NDArray[np.float32] = field(init=False)
+    prior: NDArray[np.float64] = field(init=False)
+    """Planning weight per metre of the prior (NaN: none)."""
     version: int = 0
 
     def __post_init__(self) -> None:
@@ -85,7 +93,7 @@ class PlanningMap:
         self.perceived = np.full(self.shape, np.nan, np.float32)  # passable cost; NaN: none
         self.perceived_range = np.full(self.shape, np.inf, np.float32)
         self.lethal_odds = np.zeros(self.shape, np.float32)
-        self.prior = np.full(self.shape, np.nan, np.float32)  # NaN: not confident
+        self.prior = np.full(self.shape, np.nan, np.float64)  # NaN: not confident
         self.resolution = self.grid.resolution * self.factor
 
     # --- frames ---------------------------------------------------------------------------
@@ -150,12 +158,9 @@ class PlanningMap:
         )
 
     def _weights(self, perceived: NDArray, prior: NDArray, blocked: NDArray) -> NDArray:
-        cost = np.where(
-            np.isfinite(perceived),
-            perceived,
-            np.where(np.isfinite(prior), prior, self.default_cost),
-        )
+        cost = np.where(np.isfinite(perceived), perceived, self.default_cost)
         weight = plan_weight(cost, self.objective, self.blocked_above)
+        weight = np.where(np.isfinite(perceived) | ~np.isfinite(prior), weight, prior)
         return np.where(blocked, np.inf, weight)
 
     def _changed(self, before: NDArray, after: NDArray) -> None:
@@ -194,7 +199,8 @@ class PlanningMap:
     ) -> None:
         """A prior patch on the scene grid at (row0, col0): μ and σ_p (ln cost) and the
         confidence mask (rows, cols). Planning cells wholly inside it take the block maximum
-        of exp(μ + risk_z·σ_p) where every sub-cell is confident, else lose their prior."""
+        of the expected weight (see the module) where every sub-cell is confident, else lose
+        their prior."""
         f = self.factor
         i0, j0 = max(-(-row0 // f), 0), max(-(-col0 // f), 0)
         i1 = min((row0 + mu.shape[0]) // f, self.grid.height // f)
@@ -203,11 +209,18 @@ class PlanningMap:
             return
         r0, c0 = i0 * f - row0, j0 * f - col0
         part = np.s_[r0 : r0 + (i1 - i0) * f, c0 : c0 + (j1 - j0) * f]
-        y = mu[part].astype(np.float64) + self.risk_z * sigma[part]
-        cost = np.clip(np.exp(np.minimum(y, np.log(COST_MAX))), COST_MIN, COST_MAX)
-        ok = confident[part] & np.isfinite(cost)
+        m, sd = mu[part].astype(np.float64), sigma[part].astype(np.float64)
+        cost = np.clip(np.exp(np.minimum(m + self.risk_z * sd, math.log(COST_MAX))), COST_MIN, None)
+        p_lethal = ndtr((m - math.log(self.blocked_above)) / np.maximum(sd, 1e-6))
+        lethal = plan_weight(np.array(COST_MAX), self.objective, self.blocked_above)
+        weight = (1 - p_lethal) * plan_weight(
+            np.minimum(cost, np.nextafter(self.blocked_above, 0)),
+            self.objective,
+            self.blocked_above,
+        ) + p_lethal * lethal
+        ok = confident[part] & np.isfinite(weight)
         shape = (i1 - i0, f, j1 - j0, f)
-        worst = np.where(ok, cost, 0).reshape(shape).max(axis=(1, 3))
+        worst = np.where(ok, weight, 0).reshape(shape).max(axis=(1, 3))
         all_ok = ok.reshape(shape).all(axis=(1, 3))
         ii, jj = np.mgrid[i0:i1, j0:j1]
         flat = (ii * self.shape[1] + jj).ravel()
@@ -217,7 +230,8 @@ class PlanningMap:
 
     def set_prior_everywhere(self, cost: NDArray[np.floating]) -> None:
         """The whole scene's prior, all confident (the oracle: cost = the truth)."""
-        self.prior = block_max(cost.astype(np.float32), self.factor, COST_MAX)
+        truth = block_max(cost.astype(np.float32), self.factor, COST_MAX)
+        self.prior = plan_weight(truth, self.objective, self.blocked_above)
         self.version += 1
 
     # --- planning -------------------------------------------------------------------------
