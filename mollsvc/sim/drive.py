@@ -2,9 +2,9 @@
 plans and drives from a start to a goal; time, distance and interventions are counted.
 
 Modes: "perception" — perceived costs, `default_cost` elsewhere; "moll" — also the
-mission's prior where confident, pushed samples every tick and a prior patch pulled every
-`prior_every_s`; "oracle" — the true cost map as a confident prior everywhere (the limit
-of what any prior can give).
+mission's prior where confident, samples pushed every `push_every_s` and a prior patch
+pulled every `prior_every_s`; "oracle" — the true cost map as a confident prior
+everywhere (the limit of what any prior can give).
 
 Vehicle model: speed = `mollsvc.costs.speed_mps` of the true cost of the cell it is in;
 it follows the planned path through planning-cell centres. Re-plans every `replan_s` and

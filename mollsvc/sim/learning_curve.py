@@ -182,7 +182,9 @@ def plot_curve(report: dict, path) -> None:
         minutes = np.asarray(report["times_s"]) / 60.0
         ax.plot(minutes, report["moll_mae"], "-o", ms=3, label=f"MOLL online ({report['learner']})")
         if "moll_seed_mae" in report:
-            ax.plot(minutes, report["moll_seed_mae"], "-o", ms=3, label="MOLL online (seed)")
+            ax.plot(
+                minutes, report["moll_seed_mae"], "-o", ms=3, color="C4", label="MOLL online (seed)"
+            )
         if report.get("hand_trained_mae") is not None:
             ax.axhline(report["hand_trained_mae"], color="C1", ls="--", label="hand-trained MLP")
         ax.axhline(report["oracle_mae"], color="C2", ls=":", label="oracle batch fit (linear)")
