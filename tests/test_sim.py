@@ -147,3 +147,40 @@ def test_moll_learns_through_the_service_in_process(setup, course):
     assert record.n_batches == 150 or result.finished  # 30 s at 5 Hz
     assert record.stats.n > 1000 and record.version > 0
     assert len(service.missions.track(mission)) == record.n_batches
+
+
+def test_one_misread_neither_clears_an_obstacle_seen_many_times_nor_blocks_open_ground(setup):
+    _, _, world = setup
+    pmap = PlanningMap(world.grid, 2)
+    wall, ground = (10, 10), (10, 20)
+    rows = np.array([20, 20, 21, 21, 20, 20, 21, 21])
+    cols = np.array([20, 21, 20, 21, 40, 41, 40, 41])  # the scene cells of both blocks
+    rng_m = np.full(8, 3.0)
+
+    def read(wall_cost: float, ground_cost: float) -> None:
+        cost = np.array([wall_cost] * 4 + [ground_cost] * 4)
+        pmap.add_perception(rows, cols, cost, rng_m)
+
+    for _ in range(10):
+        read(LETHAL_COST, 48.0)
+    read(16.0, LETHAL_COST)  # one misread of each, at the same range
+    assert pmap.blocked[wall] and not pmap.blocked[ground]
+    assert pmap.plan_cost()[ground] == 48.0
+    for _ in range(10):  # … but consistent evidence does change the belief
+        read(16.0, LETHAL_COST)
+    assert not pmap.blocked[wall] and pmap.blocked[ground]
+
+
+def test_the_prior_weighs_as_its_expected_weight_with_the_chance_of_a_lethal_cell(setup):
+    _, _, world = setup
+    pmap = PlanningMap(world.grid, 1)
+    mu = np.log(np.array([[48.0, 48.0], [20000.0, 20000.0]], np.float32))
+    sigma = np.array([[0.5, 0.5], [0.5, 2.0]], np.float32)
+    pmap.set_prior(0, 0, mu, sigma, np.ones((2, 2), bool))
+    from scipy.stats import norm
+
+    p = norm.sf(np.log(pmap.blocked_above), mu.astype(np.float64), sigma.astype(np.float64))
+    passable = np.exp(mu.astype(np.float64))
+    expected = (1 - p) * passable + p * LETHAL_COST
+    np.testing.assert_allclose(pmap.plan_cost()[:2, :2], expected, rtol=1e-6)
+    assert pmap.plan_cost()[1, 1] > pmap.plan_cost()[1, 0]  # less sure, more likely lethal
