@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -20,6 +21,8 @@ from mollsvc.plots import png_figure
 from mollsvc.service.missions import Hyperparameters, MissionService, shift_cells
 from mollsvc.service.scenes import ingest, register_sample_scene
 from mollsvc.sim.courses import draw_courses
+from mollsvc.sim.drive import DriveParams
+from mollsvc.sim.planner import OBJECTIVES
 from mollsvc.sim.table1 import format_table, plot_course, run_table1, summary, write_report
 from mollsvc.sim.transport import InProcessClient
 from mollsvc.sim.world import load_classes, read_legend, sample_world, world_from_classes
@@ -111,9 +114,18 @@ def _out(args: argparse.Namespace) -> Path:
     return out
 
 
-def _drive_moll(args, service: MissionService, name: str, world, every_s: float = 1e9):
-    """One MOLL mission driving seeded courses one after another for --minutes: its
-    learning curve (scored every `every_s` of driving) and id."""
+EXPERIMENT_DRIVE = DriveParams(push_every_s=DriveParams().prior_every_s)
+"""In-process experiments send the samples gathered between two prior pulls as one batch
+just before the pull: the model at every pull is the same as with a batch per tick (the
+ledger is order-independent), in a tenth of the transactions."""
+
+
+def _drive_moll(
+    args, service: MissionService, name: str, world, every_s: float = 1e9, learner=None
+):
+    """One MOLL mission (the service's default learner, or `learner`) driving seeded
+    courses one after another for --minutes: its learning curve (scored every `every_s` of
+    driving) and id."""
     from mollsvc.cli import UsageError
     from mollsvc.sim.learning_curve import moll_curve
 
@@ -121,7 +133,16 @@ def _drive_moll(args, service: MissionService, name: str, world, every_s: float 
         courses = draw_courses(world, 50, seed=args.seed, min_distance_m=args.min_distance)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    return moll_curve(service, name, world, courses, every_s=every_s, max_time_s=args.minutes * 60)
+    return moll_curve(
+        service,
+        name,
+        world,
+        courses,
+        every_s=every_s,
+        max_time_s=args.minutes * 60,
+        params=EXPERIMENT_DRIVE,
+        hyper=Hyperparameters(learner=learner) if learner else None,
+    )
 
 
 def _cmd_table1(args: argparse.Namespace) -> int:
@@ -140,14 +161,30 @@ def _cmd_table1(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UsageError(str(exc)) from None
 
-    def new_client(course) -> InProcessClient:
-        return InProcessClient(service, service.create_mission(name).id)
+    def new_client(course, learner: str | None) -> InProcessClient:
+        hyper = Hyperparameters(learner=learner) if learner else None
+        return InProcessClient(service, service.create_mission(name, hyper).id)
+
+    columns = {
+        "perception": ("perception", None),
+        **{
+            ("moll" if learner == args.learner else f"moll-{learner}"): ("moll", learner)
+            for learner in dict.fromkeys(["seed", args.learner])
+        },
+        "oracle": ("oracle", None),
+    }
 
     def log(line: str) -> None:
         print(line, file=sys.stderr, flush=True)
 
-    results = run_table1(world, courses, new_client, log=log)
-    report = {"scene": name, "seed": args.seed, **summary(results, courses)}
+    params = replace(EXPERIMENT_DRIVE, objective=args.objective)
+    results = run_table1(world, courses, new_client, columns=columns, params=params, log=log)
+    report = {
+        "scene": name,
+        "seed": args.seed,
+        "objective": args.objective,
+        **summary(results, courses),
+    }
     out = _out(args)
     path = write_report(report, out)
     for c in courses:
@@ -198,17 +235,28 @@ def _cmd_learning_curve(args: argparse.Namespace) -> int:
         predicted = lc.hand_trained_log_cost(training, features, table, args.seed)
         report["hand_trained_mae"] = lc.mae(predicted, truth, everywhere)
         report["hand_trained_scenes"] = [img for img, _ in args.train]
-    curve, mission = _drive_moll(args, service, name, world, args.every)
+    curve, mission = _drive_moll(args, service, name, world, args.every, args.learner)
     report.update(
+        learner=args.learner,
         mission=mission,
         times_s=curve.times_s,
         moll_mae=curve.moll_mae,
         unsensed_cells=curve.unsensed_cells,
     )
+    seed_curve = None
+    if args.learner != "seed":
+        seed_curve, report["seed_mission"] = _drive_moll(
+            args, service, name, world, args.every, "seed"
+        )
+        report["moll_seed_mae"] = seed_curve.moll_mae
     if report["hand_trained_mae"] is not None:
         report["moll_below_hand_trained_after_s"] = lc.first_time_below(
             curve, report["hand_trained_mae"]
         )
+        if seed_curve is not None:
+            report["moll_seed_below_hand_trained_after_s"] = lc.first_time_below(
+                seed_curve, report["hand_trained_mae"]
+            )
     out = _out(args)
     (out / f"{name}-learning-curve.json").write_text(json.dumps(report, indent=1))
     lc.plot_curve(report, out / f"{name}-learning-curve.png")
@@ -227,8 +275,12 @@ def _cmd_learning_curve(args: argparse.Namespace) -> int:
             "  MOLL below the hand-trained map after "
             + (f"{below / 60:.1f} min" if below is not None else "— (not within the run)")
         )
-    for t, m in zip(curve.times_s, curve.moll_mae, strict=True):
-        print(f"  {t / 60:5.1f} min  MOLL {m:.3f}")
+    seed_mae = report.get("moll_seed_mae", [None] * len(curve.times_s))
+    for t, m, m0 in zip(curve.times_s, curve.moll_mae, seed_mae, strict=True):
+        print(
+            f"  {t / 60:5.1f} min  MOLL ({args.learner}) {m:.3f}"
+            + (f"   MOLL (seed) {m0:.3f}" if m0 is not None else "")
+        )
     print(f"results: {out}/{name}-learning-curve.json, .png")
     return 0
 
@@ -409,6 +461,17 @@ def _plot_selection(report: dict, path: Path) -> None:
         ax.legend(fontsize=8)
 
 
+def _learner_option(p: argparse.ArgumentParser) -> None:
+    from mollsvc.learning import LEARNERS
+
+    p.add_argument(
+        "--learner",
+        choices=LEARNERS,
+        default="experts",
+        help="MOLL's learner (the seed's linear model is always driven too, for comparison)",
+    )
+
+
 def _scene_options(p: argparse.ArgumentParser) -> None:
     scene = p.add_argument_group("labelled scene (default: the bundled sample)")
     scene.add_argument("--image", help="imagery")
@@ -433,6 +496,13 @@ def add_experiment_commands(
     )
     _scene_options(p)
     p.add_argument("--courses", type=int, default=10)
+    _learner_option(p)
+    p.add_argument(
+        "--objective",
+        choices=OBJECTIVES,
+        default=DriveParams().objective,
+        help="what the planner minimises: cost × distance, or the time at the speed model",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--min-distance", type=float, default=150.0, help="m")
     p.add_argument("--max-distance", type=float, default=float("inf"), help="m")
@@ -454,6 +524,7 @@ def add_experiment_commands(
         "baseline; repeat for more",
     )
     p.add_argument("--minutes", type=float, default=10.0, help="driving time (min)")
+    _learner_option(p)
     p.add_argument("--every", type=float, default=20.0, help="score every … s of driving")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--min-distance", type=float, default=150.0, help="course length ≥ (m)")

@@ -12,7 +12,7 @@ from mollsvc.service.scenes import register_sample_scene
 from mollsvc.sim.courses import DRIVABLE_MAX_COST, draw_courses
 from mollsvc.sim.drive import DriveParams, drive
 from mollsvc.sim.perception import Perception, Sensor
-from mollsvc.sim.planner import PlanningMap, block_max
+from mollsvc.sim.planner import PlanningMap, block_max, plan_weight
 from mollsvc.sim.transport import InProcessClient
 from mollsvc.sim.world import LETHAL_COST, sample_world
 from tests.api_helpers import truth_cost
@@ -118,8 +118,9 @@ def test_with_a_perfect_prior_the_vehicle_drives_the_planners_optimum(setup, cou
     result = drive(world, course.start, course.goal, "oracle", perception=PERFECT, params=params)
     assert result.finished and result.interventions == 0
     pmap = PlanningMap(world.grid, 2, params.default_cost)
-    truth = block_max(world.cost, 2, LETHAL_COST).astype(np.float64)
-    truth[truth >= pmap.blocked_above] = np.inf
+    true_cost = block_max(world.cost, 2, LETHAL_COST)
+    truth = plan_weight(true_cost, pmap.objective, pmap.blocked_above)
+    truth[true_cost >= pmap.blocked_above] = np.inf
     start, goal = pmap.cell_of(*course.start), pmap.cell_of(*course.goal)
     optimum = least_cost_path(truth, start, goal, resolution=pmap.resolution).cost
     cells = result.visited
@@ -146,3 +147,40 @@ def test_moll_learns_through_the_service_in_process(setup, course):
     assert record.n_batches == 150 or result.finished  # 30 s at 5 Hz
     assert record.stats.n > 1000 and record.version > 0
     assert len(service.missions.track(mission)) == record.n_batches
+
+
+def test_one_misread_neither_clears_an_obstacle_seen_many_times_nor_blocks_open_ground(setup):
+    _, _, world = setup
+    pmap = PlanningMap(world.grid, 2)
+    wall, ground = (10, 10), (10, 20)
+    rows = np.array([20, 20, 21, 21, 20, 20, 21, 21])
+    cols = np.array([20, 21, 20, 21, 40, 41, 40, 41])  # the scene cells of both blocks
+    rng_m = np.full(8, 3.0)
+
+    def read(wall_cost: float, ground_cost: float) -> None:
+        cost = np.array([wall_cost] * 4 + [ground_cost] * 4)
+        pmap.add_perception(rows, cols, cost, rng_m)
+
+    for _ in range(10):
+        read(LETHAL_COST, 48.0)
+    read(16.0, LETHAL_COST)  # one misread of each, at the same range
+    assert pmap.blocked[wall] and not pmap.blocked[ground]
+    assert pmap.plan_cost()[ground] == 48.0
+    for _ in range(10):  # … but consistent evidence does change the belief
+        read(16.0, LETHAL_COST)
+    assert not pmap.blocked[wall] and pmap.blocked[ground]
+
+
+def test_the_prior_weighs_as_its_expected_weight_with_the_chance_of_a_lethal_cell(setup):
+    _, _, world = setup
+    pmap = PlanningMap(world.grid, 1)
+    mu = np.log(np.array([[48.0, 48.0], [20000.0, 20000.0]], np.float32))
+    sigma = np.array([[0.5, 0.5], [0.5, 2.0]], np.float32)
+    pmap.set_prior(0, 0, mu, sigma, np.ones((2, 2), bool))
+    from scipy.stats import norm
+
+    p = norm.sf(np.log(pmap.blocked_above), mu.astype(np.float64), sigma.astype(np.float64))
+    passable = np.exp(mu.astype(np.float64))
+    expected = (1 - p) * passable + p * LETHAL_COST
+    np.testing.assert_allclose(pmap.plan_cost()[:2, :2], expected, rtol=1e-6)
+    assert pmap.plan_cost()[1, 1] > pmap.plan_cost()[1, 0]  # less sure, more likely lethal

@@ -97,7 +97,8 @@ def part_statistics(
     record = service.mission(mission_id)
     scene = service.scenes.open(record.scene)
     reader = scene.reader(feature_layer_name(record.featureset_id))
-    bands = service.bands(record)
+    # the evidence of a shift is the linear model's on the mission's bands, whatever its learner
+    bands = service.feature_map(record).bands
     d_row, d_col = shift_cells(record.offset_x, record.offset_y, scene.grid.resolution)
     rows, cols = np.divmod(examples["cells"], scene.grid.width)
     y = examples["y"]
@@ -108,9 +109,7 @@ def part_statistics(
         stored = reader.read(Window(col0, row0, width, height))
         values = np.ma.getdata(stored).astype(np.float64) * FEATURE_SCALE
         mask = np.ma.getmaskarray(stored)
-        if bands is not None:
-            values, mask = values[bands], mask[bands]
-        return np.ma.MaskedArray(values, mask=mask)
+        return np.ma.MaskedArray(values[bands], mask=mask[bands])
 
     return shift_statistics(
         read_window,

@@ -22,7 +22,15 @@ from rasterio.windows import Window
 from mollsvc.costs import from_log_cost, to_log_cost, valid_cost_mask
 from mollsvc.errors import IncompatibleFeatureSet, InvalidParameters, InvalidSamples
 from mollsvc.features import FeatureSet
-from mollsvc.learning import ARDResult, BayesianLinearModel, Posterior, SufficientStats, ard
+from mollsvc.learning import (
+    LEARNERS,
+    ARDResult,
+    BayesianLinearModel,
+    FeatureMap,
+    Posterior,
+    SufficientStats,
+    ard,
+)
 from mollsvc.ledger import CellExamples, LedgerPolicy, merge
 from mollsvc.service.features import feature_layer_name
 from mollsvc.service.scenes import FeatureSetRegistry
@@ -51,7 +59,9 @@ class Hyperparameters:
     sigma_l: model noise σ_l; sigma_g: perception label noise σ_g;
     max_range_m / range_bucket_m: the ledger policy (metres);
     confidence_sigma: predictions with σ_p below this are confident;
-    features: the names of the feature-set bands the model uses (None: all of them).
+    features: the names of the feature-set bands the model uses (None: all of them);
+    learner: what its weights multiply, one of `mollsvc.learning.LEARNERS` ("seed": the
+    bands themselves; "experts": one linear model per mixture component).
     """
 
     alpha: float | list[float] = 0.1
@@ -61,6 +71,7 @@ class Hyperparameters:
     range_bucket_m: float = 0.5
     confidence_sigma: float = 1.0
     features: list[str] | None = None
+    learner: str = "seed"
 
     def __post_init__(self) -> None:
         alphas = np.atleast_1d(np.asarray(self.alpha, np.float64))
@@ -71,13 +82,14 @@ class Hyperparameters:
             "max_range_m": math.isfinite(self.max_range_m) and self.max_range_m > 0,
             "range_bucket_m": math.isfinite(self.range_bucket_m) and self.range_bucket_m > 0,
             "confidence_sigma": self.confidence_sigma > 0,
+            "learner": self.learner in LEARNERS,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
             raise InvalidParameters(
                 f"invalid {', '.join(bad)}: alpha must be > 0, sigma_l and sigma_g in "
                 f"[0, {MAX_SIGMA:g}] (not both 0), max_range_m, range_bucket_m and "
-                "confidence_sigma > 0"
+                f"confidence_sigma > 0, learner one of {', '.join(LEARNERS)}"
             )
         if self.sigma_l == 0 and self.sigma_g == 0:
             raise InvalidParameters("sigma_l and sigma_g cannot both be 0")
@@ -215,7 +227,10 @@ class MissionService:
                     f"features must be distinct names of the feature set; unknown: "
                     f"{', '.join(unknown) or 'none'}; available: {', '.join(names)}"
                 )
-        k = len(hyper.features) if hyper.features is not None else len(names)
+        try:
+            k = _feature_map(names, hyper).dim
+        except ValueError as exc:
+            raise InvalidParameters(str(exc)) from None
         alpha = hyper.alpha
         if isinstance(alpha, list) and len(alpha) != k:
             raise InvalidParameters(f"alpha has {len(alpha)} values; the feature set has {k}")
@@ -273,16 +288,12 @@ class MissionService:
         return self.featuresets.load(record.featureset_id)
 
     def feature_names(self, record: MissionRecord) -> list[str]:
-        """The names of the features the mission's model uses, in weight order."""
-        return self.hyper(record).features or list(self.featureset(record).names)
+        """The names of the mission's weights, in order."""
+        return self.feature_map(record).weight_names
 
-    def bands(self, record: MissionRecord) -> np.ndarray | None:
-        """Indices of the mission's features among the stack's bands (None: all)."""
-        used = self.hyper(record).features
-        if used is None:
-            return None
-        names = list(self.featureset(record).names)
-        return np.array([names.index(n) for n in used], np.int64)
+    def feature_map(self, record: MissionRecord) -> FeatureMap:
+        """Stack rows → what the mission's weights multiply."""
+        return _feature_map(self.featureset(record).names, self.hyper(record))
 
     def _scene_featuresets(self, scene: Scene) -> list[str]:
         return [ly.source for ly in scene.layers.values() if ly.kind == "features" and ly.source]
@@ -295,17 +306,17 @@ class MissionService:
         featureset_id: str,
         cells: np.ndarray,
         offset: tuple[float, float],
-        bands: np.ndarray | None = None,
+        fmap: FeatureMap | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Features (m, k) float64 of vehicle-frame cells under `offset` (only `bands`, if
-        given), and validity (m,)."""
+        """Features (m, k) float64 of vehicle-frame cells under `offset` (mapped by `fmap`,
+        if given), and validity (m,)."""
         reader = scene.reader(feature_layer_name(featureset_id))
         rows, cols = np.divmod(np.asarray(cells, np.int64), scene.grid.width)
         d_row, d_col = shift_cells(*offset, scene.grid.resolution)
         values = reader.gather(rows + d_row, cols + d_col)
         valid = ~np.ma.getmaskarray(values).any(axis=1)
         X = np.ma.getdata(values).astype(np.float64)
-        return (X if bands is None else X[:, bands]), valid
+        return (X if fmap is None else fmap(X)), valid
 
     def rebuild_stats(
         self,
@@ -324,7 +335,7 @@ class MissionService:
                 record.featureset_id,
                 rows.cells,
                 offset or (record.offset_x, record.offset_y),
-                self.bands(record),
+                self.feature_map(record),
             )
             if valid.any():
                 stats.learn(X[valid], rows.y[valid])
@@ -480,13 +491,14 @@ class MissionService:
     def _batch_features(
         self, scene: Scene, record: MissionRecord, cells: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Features (m, k) and validity (m,) of vehicle-frame cells under the mission's offset."""
+        """What the weights multiply (m, dim) and validity (m,) of vehicle-frame cells under
+        the mission's offset."""
         return self.cell_features(
             scene,
             record.featureset_id,
             cells,
             (record.offset_x, record.offset_y),
-            self.bands(record),
+            self.feature_map(record),
         )
 
     # --- prediction -----------------------------------------------------------------------
@@ -526,7 +538,7 @@ class MissionService:
             (record.offset_x, record.offset_y),
             self.hyper(record).confidence_sigma,
             record.version,
-            self.bands(record),
+            self.feature_map(record),
         )
 
     # --- what the vehicle did (GeoJSON, lon/lat WGS84 per RFC 7946) -----------------------
@@ -614,8 +626,7 @@ class MissionService:
         model = self.model(record)
         post = model.posterior()
         snapshot_id = f"s{uuid.uuid4().hex[:12]}"
-        bands = self.bands(record)
-        n_bands = len(self.featureset(record).names)
+        fmap = self.feature_map(record)
         self.missions.save_snapshot(
             snapshot_id,
             record.id,
@@ -626,7 +637,8 @@ class MissionService:
                 "chol": post.chol,
                 "sigma_l": np.float64(model.sigma_l),
                 "confidence_sigma": np.float64(self.hyper(record).confidence_sigma),
-                "bands": np.arange(n_bands) if bands is None else bands,
+                "bands": fmap.bands,
+                "learner": np.int64(LEARNERS.index(fmap.learner)),
             },
         )
         return snapshot_id
@@ -641,6 +653,12 @@ class MissionService:
                 f"{scene_name!r} has {', '.join(self._scene_featuresets(scene)) or 'none'}"
             )
         model = FrozenModel(Posterior(arrays["mean"], arrays["chol"]), float(arrays["sigma_l"]))
+        stack = self.featuresets.load(meta["featureset_id"]).names
+        fmap = FeatureMap(
+            tuple(stack),
+            tuple(stack[int(i)] for i in arrays.get("bands", range(len(stack)))),
+            LEARNERS[int(arrays.get("learner", 0))],
+        )
         return predict_window(
             scene,
             meta["featureset_id"],
@@ -649,7 +667,7 @@ class MissionService:
             (0.0, 0.0),
             float(arrays["confidence_sigma"]),
             meta["version"],
-            arrays.get("bands"),
+            fmap,
         )
 
 
@@ -676,19 +694,44 @@ def predict_window(
     offset: tuple[float, float],
     confidence_sigma: float,
     version: int,
-    bands: np.ndarray | None = None,
+    fmap: FeatureMap,
 ) -> Prediction:
     """Prediction on `window` of the scene grid, features read through the paging cache;
-    `bands`: the indices of the stack bands the model uses (None: all)."""
+    `fmap`: stack rows → what the model's weights multiply."""
     d_row, d_col = shift_cells(*offset, scene.grid.resolution)
     shifted = Window(window.col_off + d_col, window.row_off + d_row, window.width, window.height)
     reader = scene.reader(feature_layer_name(featureset_id))
-    stored, scale, offset = stored_features(reader, shifted, bands)
-    valid = ~np.ma.getmaskarray(stored).any(axis=0)
-    mu, sigma = model.predict_stored(np.ma.getdata(stored), scale, offset)
+    mu, sigma, valid = predict_stack(model, reader, shifted, fmap)
     cost = np.where(valid, from_log_cost(mu), np.nan).astype(np.float32)
     sigma = np.where(valid, sigma, np.nan).astype(np.float32)
     return Prediction(window, cost, sigma, valid & (sigma < confidence_sigma), version, mu)
+
+
+def predict_stack(
+    model: BayesianLinearModel | FrozenModel,
+    reader: RasterReader,
+    window: Window,
+    fmap: FeatureMap,
+    return_std: bool = True,
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """μ and (if `return_std`) σ_p of ln cost, (rows, cols) float32, and validity on a window
+    of a feature-stack reader. The seed learner predicts on the stored int8 values with the
+    decode folded into its weights; expanded learners decode and map the stack rows."""
+    if fmap.learner == "seed":
+        stored, scale, offset = stored_features(reader, window, fmap.bands)
+        valid = ~np.ma.getmaskarray(stored).any(axis=0)
+        out = model.predict_stored(np.ma.getdata(stored), scale, offset, return_std=return_std)
+        mu, sigma = out if return_std else (out, None)
+    else:
+        values = reader.read_values(window)
+        valid = ~np.ma.getmaskarray(values)[fmap.bands].any(axis=0)
+        k, rows, cols = values.shape
+        X = np.moveaxis(np.ma.getdata(values), 0, -1).reshape(-1, k)
+        mu, sigma = model.predict(np.ascontiguousarray(fmap(X)))
+        mu, sigma = mu.reshape(rows, cols), sigma.reshape(rows, cols)
+        sigma = sigma if return_std else None
+    mu = mu.astype(np.float32, copy=False)
+    return mu, (None if sigma is None else sigma.astype(np.float32, copy=False)), valid
 
 
 def stored_features(
@@ -719,6 +762,11 @@ def _same_features(a: MissionRecord, b: MissionRecord) -> bool:
         b.offset_y,
         b.params,
     )
+
+
+def _feature_map(stack_names: list[str] | tuple[str, ...], hyper: Hyperparameters) -> FeatureMap:
+    used = None if hyper.features is None else tuple(hyper.features)
+    return FeatureMap(tuple(stack_names), used, hyper.learner)
 
 
 def _stats_close(a: SufficientStats, b: SufficientStats) -> bool:

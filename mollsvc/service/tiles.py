@@ -19,7 +19,7 @@ from rasterio.windows import Window
 from mollsvc.costs import from_log_cost, to_log_cost
 from mollsvc.errors import InvalidParameters
 from mollsvc.service.features import feature_layer_name
-from mollsvc.service.missions import MissionService, shift_cells, stored_features
+from mollsvc.service.missions import MissionService, predict_stack, shift_cells
 from mollsvc.store import MissionRecord
 from tiles.cache import BlockCache
 from tiles.colormaps import rgb8
@@ -126,7 +126,7 @@ class TileService:
         model = self.service.model(record)
         threshold = self.service.hyper(record).confidence_sigma
         features = self._source(scene.path(feature_layer_name(record.featureset_id)), None)
-        bands = self.service.bands(record)
+        fmap = self.service.feature_map(record)
         band = MISSION_LAYERS.index(req.layer)
 
         def source(level: int | None, window: Window) -> np.ma.MaskedArray:
@@ -136,14 +136,16 @@ class TileService:
             shifted = Window(
                 window.col_off + d_col, window.row_off + d_row, window.width, window.height
             )
-            stored, scale, offset = stored_features(features.reader(level), shifted, bands)
-            valid = ~np.ma.getmaskarray(stored).any(axis=0)
-            data = np.ma.getdata(stored)
-            if band == 0:  # the mean alone: no σ_p to compute
-                out = from_log_cost(model.predict_stored(data, scale, offset, return_std=False))
+            # the mean alone needs no σ_p
+            mu, sigma, valid = predict_stack(
+                model, features.reader(level), shifted, fmap, return_std=band > 0
+            )
+            if band == 0:
+                out = from_log_cost(mu)
+            elif band == 1:
+                out = sigma
             else:
-                sigma = model.predict_stored(data, scale, offset)[1]
-                out = sigma if band == 1 else (sigma < threshold)
+                out = sigma < threshold
             out = out[None].astype(np.float32, copy=False)
             return np.ma.MaskedArray(out, mask=np.broadcast_to(~valid, out.shape))
 
