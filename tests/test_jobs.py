@@ -233,6 +233,19 @@ def sample_mission(settings: WorkerSettings) -> tuple[MissionService, str]:
     return service, mission
 
 
+def test_feature_selection_refuses_to_derive_a_mission_from_an_experts_mission(settings):
+    from mollsvc.errors import InvalidParameters
+    from mollsvc.service.missions import Hyperparameters
+
+    service = MissionService.open(settings.data_dir, settings.database_url, 64 << 20)
+    scene = register_sample_scene(service.scenes)
+    mission = service.create_mission(scene, Hyperparameters(learner="experts")).id
+    queue = JobQueue(settings, service)
+    with pytest.raises(InvalidParameters, match="seed learner"):
+        queue.submit("feature-selection", {"mission": mission, "create_mission": True})
+    assert queue.submit("feature-selection", {"mission": mission})["state"] == "queued"
+
+
 def test_costmap_export_fans_out_over_two_workers(settings, sample_mission, tmp_path):
     service, mission = sample_mission
     queue = JobQueue(settings, service)

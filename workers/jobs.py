@@ -193,7 +193,16 @@ def _costmap_finish(ctx: JobContext, params: dict, payloads: list[bytes], progre
 
 def _selection_validate(ctx: JobContext, params: dict) -> dict:
     record = ctx.service.mission(params["mission"])
-    return {"mission": record.id, "create_mission": bool(params.get("create_mission", False))}
+    create = bool(params.get("create_mission", False))
+    learner = ctx.service.hyper(record).learner
+    if create and learner != "seed":
+        # an expanded learner's weights are band × component pairs: a band subset cannot
+        # express which of them ARD kept
+        raise InvalidParameters(
+            f"create_mission needs a mission with the seed learner; mission {record.id} uses "
+            f"{learner!r} (run without create_mission to get the ARD result for its weights)"
+        )
+    return {"mission": record.id, "create_mission": create}
 
 
 def _selection_run(ctx: JobContext, params: dict, progress: Progress) -> dict:
