@@ -485,6 +485,13 @@ def _scene_options(p: argparse.ArgumentParser) -> None:
     scene.add_argument("--crs", help="assigned grid CRS, e.g. EPSG:32640")
 
 
+def _course_options(p: argparse.ArgumentParser) -> None:
+    """The seeded courses and where results go: shared by every experiment."""
+    p.add_argument("--seed", type=int, default=0, help="seed of the courses")
+    p.add_argument("--min-distance", type=float, default=150.0, help="course length ≥ (m)")
+    p.add_argument("--out", default="experiments", help="folder for JSON and plots")
+
+
 def add_experiment_commands(
     commands: argparse._SubParsersAction, common: argparse.ArgumentParser
 ) -> None:
@@ -503,10 +510,8 @@ def add_experiment_commands(
         default=DriveParams().objective,
         help="what the planner minimises: cost × distance, or the time at the speed model",
     )
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--min-distance", type=float, default=150.0, help="m")
-    p.add_argument("--max-distance", type=float, default=float("inf"), help="m")
-    p.add_argument("--out", default="experiments", help="folder for JSON and plots")
+    _course_options(p)
+    p.add_argument("--max-distance", type=float, default=float("inf"), help="course length ≤ (m)")
     p.set_defaults(func=_cmd_table1)
 
     p = experiment.add_parser(
@@ -526,9 +531,7 @@ def add_experiment_commands(
     p.add_argument("--minutes", type=float, default=10.0, help="driving time (min)")
     _learner_option(p)
     p.add_argument("--every", type=float, default=20.0, help="score every … s of driving")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--min-distance", type=float, default=150.0, help="course length ≥ (m)")
-    p.add_argument("--out", default="experiments", help="folder for JSON and plots")
+    _course_options(p)
     p.set_defaults(func=_cmd_learning_curve)
 
     p = experiment.add_parser(
@@ -546,9 +549,7 @@ def add_experiment_commands(
         default=True,
         help="also drive with no shift imposed, to measure the labels' own offset",
     )
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--min-distance", type=float, default=150.0, help="course length ≥ (m)")
-    p.add_argument("--out", default="experiments", help="folder for JSON and plots")
+    _course_options(p)
     p.set_defaults(func=_cmd_alignment)
 
     p = experiment.add_parser(
@@ -558,7 +559,5 @@ def add_experiment_commands(
     )
     _scene_options(p)
     p.add_argument("--minutes", type=float, default=5.0, help="driving time (min)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--min-distance", type=float, default=150.0, help="course length ≥ (m)")
-    p.add_argument("--out", default="experiments", help="folder for JSON and plots")
+    _course_options(p)
     p.set_defaults(func=_cmd_feature_selection)
