@@ -8,12 +8,17 @@ same features with cv2 filters (Gabor by 2-D `cv2.filter2D`) and scikit-learn
 Peak RSS of ours is measured in a fresh process per case, on the scene and on the scene
 tiled 2×2 (4× larger): it should stay flat.
 
-Run: .venv/bin/python benchmarks/bench_features.py
+Ours runs `--repeat` times (default 3, each in a fresh process); the table gives the run
+with the median end-to-end time and the range over all runs.
+
+Run: .venv/bin/python benchmarks/bench_features.py [--repeat 3]
 """
 
 from __future__ import annotations
 
+import argparse
 import json
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -155,13 +160,19 @@ def _child(kind: str, data_dir: Path, name: str) -> dict:
 
 
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeat", type=int, default=3, help="runs of ours (median reported)")
+    repeat = max(1, parser.parse_args().repeat)
     with tempfile.TemporaryDirectory() as tmp:
         data_dir = Path(tmp) / "data"
         _ingest(data_dir, "autzen", AUTZEN)
         big = Path(tmp) / "autzen_2x2.tif"
         _tile_2x2(AUTZEN, big)
         _ingest(data_dir, "autzen4x", big)
-        ours = _child("ours", data_dir, "autzen")
+        runs = sorted(
+            (_child("ours", data_dir, "autzen") for _ in range(repeat)), key=lambda r: r["seconds"]
+        )
+        ours = runs[len(runs) // 2]
         ours4 = _child("ours", data_dir, "autzen4x")
         ref = _child("reference", data_dir, "autzen")
     rate, rate_ref = ours["mpx"] / ours["seconds"], ref["mpx"] / ref["seconds"]
@@ -185,6 +196,12 @@ def main() -> None:
             f" / {ours['seconds'] - ours['blocks_s']:.2f}",
             f"{ref['seconds']:.2f}",
             "",
+        ),
+        (
+            f"  end to end over {repeat} runs, Mpx/s",
+            f"{ours['mpx'] / runs[-1]['seconds']:.2f}–{ours['mpx'] / runs[0]['seconds']:.2f}",
+            "",
+            f"median {statistics.median(ours['mpx'] / r['seconds'] for r in runs):.2f}",
         ),
         ("4× scene end to end, Mpx/s", f"{ours4['mpx'] / ours4['seconds']:.2f}", "", ""),
         (
