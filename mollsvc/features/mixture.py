@@ -7,12 +7,26 @@ equal to `GaussianMixture.predict_proba`.
 
 from __future__ import annotations
 
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
+from functools import cache
 
 import numpy as np
 from numba import njit
 from sklearn.mixture import GaussianMixture
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController
+
+
+@cache
+def _threadpools() -> ThreadpoolController:
+    return ThreadpoolController()
+
+
+def one_blas_thread() -> AbstractContextManager:
+    """Context in which BLAS/OpenMP pools run one thread. The controller is built once:
+    each `threadpool_limits()` call rescans the loaded libraries (~35 ms)."""
+    return _threadpools().limit(limits=1)
+
 
 CHUNK = 1 << 13
 """Pixels per step: the step's temporaries (a few × components × CHUNK float32) stay in cache."""
@@ -71,7 +85,7 @@ class MixtureModel:
         BLAS runs on one thread: for these small products its threads cost more than they
         give (measured 0.4 s vs 1.9 s for 20 000 × 7 samples on 2 cores, same result).
         """
-        with threadpool_limits(1):
+        with one_blas_thread():
             gmm = GaussianMixture(
                 n_components=components, covariance_type="full", random_state=seed, reg_covar=1e-4
             ).fit(samples.astype(np.float64))

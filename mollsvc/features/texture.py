@@ -150,6 +150,14 @@ def gabor_max_response(
     return best
 
 
+def load_kernels() -> None:
+    """Load the compiled kernels now rather than at their first real call: the first compiled
+    call in a process initialises LLVM and loads the cache (~0.2 s), which the caller can
+    overlap with I/O. Later kernels then load in milliseconds."""
+    best = np.zeros((1, 1), np.float32)
+    _take_max(best, best, best, best, best, best, 0.0, 1.0, 1.0)
+
+
 def window_mean_std(intensity: np.ndarray, size_px: int) -> tuple[np.ndarray, np.ndarray]:
     """Mean and standard deviation of intensity over a `size_px` × `size_px` box (odd size).
 

@@ -10,12 +10,11 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Callable, Iterator
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 
 import cv2
 import numpy as np
 from rasterio.windows import Window
-from threadpoolctl import threadpool_limits
 
 from mollsvc.features import (
     BlockInputs,
@@ -30,6 +29,8 @@ from mollsvc.features import (
 from mollsvc.features.colour import to_unit_float
 from mollsvc.features.elevation import fill_missing
 from mollsvc.features.featureset import rescale
+from mollsvc.features.mixture import one_blas_thread
+from mollsvc.features.texture import load_kernels
 from tiles.cog import COG_BLOCK, CogWriter
 from tiles.errors import InvalidInput
 from tiles.memory import retain_freed_memory
@@ -137,9 +138,12 @@ def fit_feature_set(
     windows = _fit_windows(scene, params.seed)
     per_window = -(-params.mixture_samples // len(windows))
 
-    def sample(i: int, w: Window) -> np.ndarray:
+    def read(w: Window) -> BlockInputs:
         haloed = Window(w.col_off - halo, w.row_off - halo, w.width + 2 * halo, w.height + 2 * halo)
-        block = read_block_inputs(scene, haloed, inputs)
+        return read_block_inputs(scene, haloed, inputs)
+
+    def sample(i: int, read_inputs: Future) -> np.ndarray:
+        block = read_inputs.result()
         raw = raw_features(block, params, resolution)[:, halo:-halo, halo:-halo]
         pixels = raw[:, block.valid[halo:-halo, halo:-halo]].T
         rng = np.random.default_rng([params.seed, i])
@@ -147,8 +151,10 @@ def fit_feature_set(
         return pixels[np.sort(take)]
 
     chunks = []
-    with threadpool_limits(1), ThreadPoolExecutor(workers, thread_name_prefix="fit") as pool:
-        for i, pixels in enumerate(pool.map(sample, range(len(windows)), windows)):
+    with one_blas_thread(), ThreadPoolExecutor(workers, thread_name_prefix="fit") as pool:
+        reads = [pool.submit(read, w) for w in windows]  # decoding imagery releases the GIL…
+        load_kernels()  # …while the compiled kernels load here (first use in a process: ~0.2 s)
+        for i, pixels in enumerate(pool.map(sample, range(len(windows)), reads)):
             if len(pixels):
                 chunks.append(pixels)
             progress((i + 1) / len(windows), "sampling features")
@@ -220,7 +226,7 @@ def compute_features(
     path = scene.folder / f"{name}.tif"
     names = featureset.names
     with (
-        threadpool_limits(1),
+        one_blas_thread(),
         ThreadPoolExecutor(workers, thread_name_prefix="features") as pool,
         CogWriter(
             path,
