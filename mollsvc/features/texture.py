@@ -8,6 +8,7 @@ radius from the edge); callers pad with a halo of real or reflected pixels.
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -40,13 +41,15 @@ def gabor_kernels(wavelength_px: float, orientations: int = 10) -> np.ndarray:
     return np.stack(kernels)
 
 
+@lru_cache(maxsize=8)
 def _gabor_factors(wavelength_px: float, orientations: int) -> list[tuple]:
     """1-D factors of the bank, grouped so orientations θ and π − θ share their work.
 
     With a circular envelope the complex kernel is separable: g_θ(x, y) = a_θ(x) b_θ(y),
     a_θ(x) = e(x) exp(i k cos θ x), b_θ(y) = e(y) exp(i k sin θ y), e Gaussian. For π − θ,
     a is conjugated and b unchanged. Returns [(a, b, dc_θ, dc_π−θ or None)], where dc is the
-    weight of the envelope subtracted from the real part to make it zero-mean.
+    weight of the envelope subtracted from the real part to make it zero-mean. Cached (the
+    same bank serves every block); callers must not modify the arrays.
     """
     sigma = 0.56 * wavelength_px
     r = gabor_radius(wavelength_px)
@@ -99,18 +102,24 @@ def _take_max(
     blur: np.ndarray,
     dc: float,
     sign_ii: float,
+    sign_ri: float,
     sign_ir: float,
+    first: bool,
 ) -> None:
-    """best = max(best, |(rr + sign_ii·ii − dc·blur) + i(ri + sign_ir·ir)|), in one pass.
+    """best = max(best, |(rr + sign_ii·ii − dc·blur) + i(sign_ri·ri + sign_ir·ir)|), in one
+    pass (`first`: best = the magnitude). A sign of 0 drops a term (its array is not used
+    for anything but must be finite).
 
     All arrays (rows, cols) float32 of one shape.
     """
-    w, s_ii, s_ir = np.float32(dc), np.float32(sign_ii), np.float32(sign_ir)
+    w = np.float32(dc)
+    s_ii, s_ri, s_ir = np.float32(sign_ii), np.float32(sign_ri), np.float32(sign_ir)
     for r in range(best.shape[0]):
         for c in range(best.shape[1]):
             real = rr[r, c] + s_ii * ii[r, c] - w * blur[r, c]
-            imag = ri[r, c] + s_ir * ir[r, c]
-            best[r, c] = max(best[r, c], np.sqrt(real * real + imag * imag))
+            imag = s_ri * ri[r, c] + s_ir * ir[r, c]
+            magnitude = np.sqrt(real * real + imag * imag)
+            best[r, c] = magnitude if first else max(best[r, c], magnitude)
 
 
 def gabor_max_response(
@@ -131,21 +140,29 @@ def gabor_max_response(
     buf = np.empty((7, *image.shape), np.float32)
     row_re, row_im, rr, ri, ir, ii, blur = buf
     _convolve_1d(_convolve_1d(image, env, 1, row_re), env, 0, blur)
-    zero = np.zeros_like(image)
-    best = np.zeros_like(image)
+    best = np.empty_like(image)  # written whole by the first _take_max
+    first = True
     for a, b, dc, dc_mirror in groups:
         complex_a, complex_b = not _is_real(a), not _is_real(b)
         _convolve_1d(image, a.real, 1, row_re)
         _convolve_1d(row_re, b.real, 0, rr)
-        x_ri = _convolve_1d(row_re, b.imag, 0, ri) if complex_b else zero
-        x_ir, x_ii = zero, zero
+        if complex_b:
+            _convolve_1d(row_re, b.imag, 0, ri)
         if complex_a:
             _convolve_1d(image, a.imag, 1, row_im)
-            x_ir = _convolve_1d(row_im, b.real, 0, ir)
-            x_ii = _convolve_1d(row_im, b.imag, 0, ii) if complex_b else zero
-        _take_max(best, rr, x_ii, x_ri, x_ir, blur, dc, -1.0, 1.0)
+            _convolve_1d(row_im, b.real, 0, ir)
+            if complex_b:
+                _convolve_1d(row_im, b.imag, 0, ii)
+        # terms of real factors are zero: their sign is 0 and rr stands in for the array
+        x_ri = ri if complex_b else rr
+        x_ir = ir if complex_a else rr
+        x_ii = ii if complex_a and complex_b else rr
+        s_ri, s_ir = float(complex_b), float(complex_a)
+        s_ii = float(complex_a and complex_b)
+        _take_max(best, rr, x_ii, x_ri, x_ir, blur, dc, -s_ii, s_ri, s_ir, first)
+        first = False
         if dc_mirror is not None:
-            _take_max(best, rr, x_ii, x_ri, x_ir, blur, dc_mirror, 1.0, -1.0)
+            _take_max(best, rr, x_ii, x_ri, x_ir, blur, dc_mirror, s_ii, s_ri, -s_ir, False)
     best *= norm
     return best
 
@@ -155,7 +172,7 @@ def load_kernels() -> None:
     call in a process initialises LLVM and loads the cache (~0.2 s), which the caller can
     overlap with I/O. Later kernels then load in milliseconds."""
     best = np.zeros((1, 1), np.float32)
-    _take_max(best, best, best, best, best, best, 0.0, 1.0, 1.0)
+    _take_max(best, best, best, best, best, best, 0.0, 1.0, 1.0, 1.0, True)
 
 
 def window_mean_std(intensity: np.ndarray, size_px: int) -> tuple[np.ndarray, np.ndarray]:
