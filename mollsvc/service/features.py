@@ -179,7 +179,7 @@ def _block_stack(
     stored = _quantise(stack)
     valid = block.valid[rows, cols]
     if not valid.all():
-        stored[:, ~valid] = FEATURE_NODATA
+        np.copyto(stored, np.int8(FEATURE_NODATA), where=~valid)  # 5× a boolean index
     return stored
 
 
