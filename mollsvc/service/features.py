@@ -8,6 +8,7 @@ blocks (OpenCV and the numba kernels release the GIL) while the caller's thread 
 
 from __future__ import annotations
 
+import threading
 from collections import deque
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -158,14 +159,36 @@ def fit_feature_set(
             if len(pixels):
                 chunks.append(pixels)
             progress((i + 1) / len(windows), "sampling features")
-    if not chunks:
-        raise InvalidInput(f"scene {scene.name!r} has no valid pixels to fit features on")
-    samples = np.concatenate(chunks).astype(np.float64)
-    names = raw_feature_names(inputs, params)
-    low, high = ranges_from_samples(samples, params.range_percentiles)
-    scaled = rescale(samples.T.astype(np.float32), low, high).T
-    mixture = MixtureModel.fit(scaled, params.mixture_components, params.seed)
+        if not chunks:
+            raise InvalidInput(f"scene {scene.name!r} has no valid pixels to fit features on")
+        samples = np.concatenate(chunks).astype(np.float64)
+        names = raw_feature_names(inputs, params)
+        low, high = ranges_from_samples(samples, params.range_percentiles)
+        scaled = rescale(samples.T.astype(np.float32), low, high).T
+        # the mixture fit runs on one core: the other decodes the blocks computed first
+        stop = threading.Event()
+        warming = pool.submit(_warm_first_blocks, scene, inputs, stop)
+        try:
+            mixture = MixtureModel.fit(scaled, params.mixture_components, params.seed)
+        finally:
+            stop.set()
+            warming.result()
     return FeatureSet(params, inputs, names, low, high, mixture)
+
+
+def _warm_first_blocks(scene: Scene, inputs: tuple[str, ...], stop: threading.Event) -> None:
+    """Decode the input layers' blocks into the block cache in the order `compute_features`
+    reads them (rows of blocks), up to half the cache's budget, until `stop` is set."""
+    readers = [scene.reader(name) for name in inputs]
+    first = readers[0]
+    budget = scene.cache.max_bytes // 2
+    for row in range(-(-first.height // first.block_rows)):
+        for col in range(-(-first.width // first.block_cols)):
+            for reader in readers:
+                if stop.is_set() or budget <= 0:
+                    return
+                block = reader.block(row, col)
+                budget -= block.data.nbytes + np.ma.getmaskarray(block).nbytes
 
 
 def _block_stack(
