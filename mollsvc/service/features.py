@@ -3,7 +3,8 @@
 Memory depends on the block size and the cache budget, not on the scene size: each block
 is read with a halo of context (real pixels inside the scene, reflected ones outside), its
 features computed exactly, the halo cropped, and the core written. Two threads compute
-blocks (OpenCV and the numba kernels release the GIL) while the caller's thread writes.
+blocks (OpenCV and the numba kernels release the GIL) while the caller's thread hands them,
+in order, to the COG writer, whose own threads compress tiles meanwhile.
 """
 
 from __future__ import annotations
