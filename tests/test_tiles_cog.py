@@ -17,6 +17,7 @@ import pytest
 import rasterio
 from affine import Affine
 from rasterio.crs import CRS
+from rasterio.enums import ColorInterp
 from rasterio.windows import Window
 from rio_cogeo.cogeo import cog_validate
 
@@ -75,6 +76,20 @@ def test_imagery_with_mask_reads_back_with_area_mean_overviews(
     want = np.stack([cv2.resize(b, (512, 512), interpolation=cv2.INTER_AREA) for b in inner])
     np.testing.assert_array_equal(got[:, :512, :512], want)
     np.testing.assert_array_equal(mask, valid[::2, ::2])
+
+
+def test_a_fourth_imagery_band_is_data_not_alpha(rgb: np.ndarray, tmp_path: Path) -> None:
+    nir = rgb.mean(axis=0).astype(np.uint8)
+    nir[:, :200] = 0  # a dark stripe: alpha would mask it
+    four = np.concatenate([rgb, nir[None]])
+    valid = np.ones((ROWS, COLS), bool)
+    valid[900:] = False
+    path = tmp_path / "four.tif"
+    _write(path, four, valid, with_mask=True)
+    with rasterio.open(path) as ds:
+        assert ColorInterp.alpha not in ds.colorinterp
+        np.testing.assert_array_equal(ds.read(), four)
+        np.testing.assert_array_equal(ds.dataset_mask() > 0, valid)
 
 
 def test_feature_stack_keeps_nodata_scales_and_subsampled_overviews(

@@ -96,6 +96,8 @@ def _template_tags(
         compress="ZSTD",
         predictor=3 if np.issubdtype(dtype, np.floating) else 2,
         interleave="pixel",
+        # GDAL's default would declare a 4th byte band alpha (a NIR band is not)
+        photometric="RGB" if count == 3 and dtype == np.uint8 else "MINISBLACK",
     )
     with rasterio.Env(GDAL_TIFF_INTERNAL_MASK=True), MemoryFile() as memfile:
         with memfile.open(**profile) as ds:
