@@ -371,7 +371,6 @@ class CogWriter:
             self._pending_tiles.clear()
             while self._in_flight:
                 self._store(self._in_flight.popleft().result())
-            self._pool.shutdown()
             spooled = [level.spool.tell() for level in self._levels]
             classic = self._directories(big=False)
             big = 8 + sum(ifd_size(t, False) for t in classic) + sum(spooled) > CLASSIC_TIFF_LIMIT
@@ -400,14 +399,13 @@ class CogWriter:
                     _copy(self._levels[li].spool, out, spooled[li])
             os.replace(staged, self.path)
         finally:
+            self._pool.shutdown(cancel_futures=True)
             self._discard()
             staged.unlink(missing_ok=True)
 
     def abort(self) -> None:
         """Discard everything written."""
-        for future in self._in_flight:
-            future.cancel()
-        self._pool.shutdown()
+        self._pool.shutdown(cancel_futures=True)
         self._discard()
 
     def _discard(self) -> None:
