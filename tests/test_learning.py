@@ -456,6 +456,28 @@ def test_experts_posterior_equals_one_independent_regression_per_mixture_compone
         np.testing.assert_allclose(sd[rows], ref_sd, atol=1e-10)
 
 
+def test_pooled_experts_are_the_shared_bands_beside_the_experts():
+    """The pooled map's columns are the bands themselves, then the experts' columns; so its
+    regression equals one on [X, experts] built by hand, and with no example of a component
+    yet that component predicts with the shared weights."""
+    rng = np.random.default_rng(3)
+    X, y, _ = make_data(300, 4, seed=4)
+    members = rng.dirichlet(np.ones(2), 300) * 2 - 1
+    stack = np.hstack([X, members])
+    names = ("const", "a", "b", "c", "gmm_0", "gmm_1")
+    pooled = FeatureMap(names, learner="pooled")
+    experts = FeatureMap(names, learner="experts")
+    assert pooled.dim == 6 + 6 * 2
+    assert pooled.weight_names[:7] == [*names, "const@gmm_0"]
+    np.testing.assert_array_equal(pooled(stack), np.hstack([stack, experts(stack)]))
+    only_first = np.argmax(members, axis=1) == 0
+    model = BayesianLinearModel(pooled.dim, alpha=0.5, sigma_l=0.3, sigma_g=0.2)
+    model.learn(pooled(stack[only_first]), y[only_first])
+    mean = model.posterior().mean
+    unseen = stack[~only_first]
+    np.testing.assert_allclose(model.predict(pooled(unseen))[0], unseen @ mean[:6], atol=1e-10)
+
+
 def test_the_seed_feature_map_selects_the_used_bands_and_experts_need_memberships():
     stack = np.arange(12.0).reshape(3, 4)
     fmap = FeatureMap(("a", "b", "c", "gmm_0"), used=("c", "a"))

@@ -6,6 +6,10 @@ into per-cluster experts (pure arrays).
   whose membership band (`gmm_*`) is largest at that cell — one linear model per
   component, still one exact Bayesian linear regression (k·c weights, c components), so
   learning, unlearning, evidence and the posterior stay closed-form.
+- "pooled": the bands as they are *and* their experts — each component's model is a shared
+  linear model plus the component's own deviation (both with the isotropic prior), so a
+  component the vehicle has not met yet predicts with the shared model instead of the
+  prior mean. One exact regression on k + k·c weights.
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ from functools import cached_property
 import numpy as np
 from numpy.typing import NDArray
 
-LEARNERS = ("seed", "experts")
+LEARNERS = ("seed", "experts", "pooled")
 CLUSTER_PREFIX = "gmm_"
 
 
@@ -32,9 +36,9 @@ class FeatureMap:
     def __post_init__(self) -> None:
         if self.learner not in LEARNERS:
             raise ValueError(f"learner must be one of {LEARNERS}, got {self.learner!r}")
-        if self.learner == "experts" and not len(self.clusters):
+        if self.learner != "seed" and not len(self.clusters):
             raise ValueError(
-                f"the experts learner needs mixture membership bands ({CLUSTER_PREFIX}*) "
+                f"the {self.learner} learner needs mixture membership bands ({CLUSTER_PREFIX}*) "
                 "among the features used"
             )
 
@@ -60,8 +64,8 @@ class FeatureMap:
     @property
     def dim(self) -> int:
         """Number of weights."""
-        k = len(self.bands)
-        return k if self.learner == "seed" else k * len(self.clusters)
+        k, c = len(self.bands), len(self.clusters)
+        return {"seed": k, "experts": k * c, "pooled": k + k * c}[self.learner]
 
     @property
     def weight_names(self) -> list[str]:
@@ -69,7 +73,8 @@ class FeatureMap:
         if self.learner == "seed":
             return list(self.names)
         parts = [self.names[j] for j in self.clusters]
-        return [f"{n}@{p}" for n in self.names for p in parts]
+        experts = [f"{n}@{p}" for n in self.names for p in parts]
+        return experts if self.learner == "experts" else list(self.names) + experts
 
     def __call__(self, stack_rows: NDArray) -> NDArray:
         """Stack rows (m, K) (every band of the stack) → what the weights multiply
@@ -81,4 +86,5 @@ class FeatureMap:
         winner = np.argmax(X[:, self.clusters], axis=1)
         out = np.zeros((len(X), X.shape[1], c), X.dtype)
         out[np.arange(len(X)), :, winner] = X
-        return out.reshape(len(X), -1)
+        experts = out.reshape(len(X), -1)
+        return experts if self.learner == "experts" else np.hstack([X, experts])

@@ -61,7 +61,8 @@ class Hyperparameters:
     confidence_sigma: predictions with σ_p below this are confident;
     features: the names of the feature-set bands the model uses (None: all of them);
     learner: what its weights multiply, one of `mollsvc.learning.LEARNERS` ("seed": the
-    bands themselves; "experts": one linear model per mixture component).
+    bands themselves; "experts": one linear model per mixture component; "pooled": a shared
+    linear model plus a deviation per component).
     """
 
     alpha: float | list[float] = 0.1
