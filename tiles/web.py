@@ -521,7 +521,7 @@ def _remap_nearest(
     mask = gather((~np.ma.getmaskarray(values).any(axis=0)).astype(np.uint8)) == 0
     raw = np.ma.getdata(values).astype(_tile_dtype(values.dtype), copy=False)
     data = np.stack([gather(np.ascontiguousarray(band)) for band in raw])
-    data[:, mask] = 0
+    np.copyto(data, 0, where=mask)  # broadcast over bands; 5× a boolean index
     return data, mask
 
 
