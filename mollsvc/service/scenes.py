@@ -30,10 +30,13 @@ def _no_progress(fraction: float, message: str) -> None:
 
 
 class FeatureSetRegistry:
-    """Saved feature sets of a data directory, by id."""
+    """Saved feature sets of a data directory, by id. An id is a digest of the set's
+    content, so a set once read stays valid: it is kept in memory (every patch, tile and
+    sample batch asks for its mission's set)."""
 
     def __init__(self, data_dir: str | Path) -> None:
         self.root = Path(data_dir) / "featuresets"
+        self._loaded: dict[str, FeatureSet] = {}
 
     def save(self, featureset: FeatureSet) -> str:
         self.root.mkdir(parents=True, exist_ok=True)
@@ -47,11 +50,15 @@ class FeatureSetRegistry:
 
     def load(self, featureset_id: str) -> FeatureSet:
         """A saved feature set by id (`fs-` and 12 hex digits); never a path."""
+        loaded = self._loaded.get(featureset_id)
+        if loaded is not None:
+            return loaded
         path = self.root / f"{featureset_id}.json"
         if not FEATURESET_ID.match(featureset_id) or not path.is_file():
             known = ", ".join(self.ids()) or "none"
             raise InvalidInput(f"no feature set {featureset_id!r} (saved: {known})")
-        return load_feature_set_file(path)
+        loaded = self._loaded[featureset_id] = load_feature_set_file(path)
+        return loaded
 
 
 def load_feature_set_file(path: str | Path) -> FeatureSet:
