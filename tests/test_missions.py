@@ -37,6 +37,7 @@ from mollsvc.service.missions import Hyperparameters, MissionService
 from mollsvc.service.predictions import write_prediction_tif
 from mollsvc.service.scenes import FeatureSetRegistry
 from mollsvc.store import MissionStore
+from tiles.errors import InvalidInput
 from tiles.store import SceneStore
 
 MU_ATOL = 2e-4  # ln cost; float32 GEMM against float64
@@ -186,6 +187,20 @@ def other_scenes(mission_scene, shared_data):
         params=FeatureParams(mixture_components=2, mixture_samples=2000, seed=3),
     )
     return same, own
+
+
+def test_a_saved_feature_set_is_read_from_its_file_once(mission_scene, monkeypatch):
+    data_dir, scene = mission_scene
+    registry = FeatureSetRegistry(data_dir)
+    first = registry.load(scene.manifest["default_feature_set"])
+
+    def unread(path):
+        raise AssertionError(f"{path} read again")
+
+    monkeypatch.setattr("mollsvc.service.scenes.load_feature_set_file", unread)
+    assert registry.load(scene.manifest["default_feature_set"]) is first
+    with pytest.raises(InvalidInput, match="no feature set"):
+        registry.load("fs-000000000000")
 
 
 @pytest.fixture
