@@ -226,6 +226,17 @@ def test_a_closer_estimate_replaces_the_example_in_the_mission_statistics(
     assert as_dict(service.missions.all_rows(mission))[cell(grid, A)] == (1, LN(20), 1)
 
 
+def test_a_batch_sent_while_a_patch_is_computed_is_delayed_never_lost(
+    service, mission, grid, features
+):
+    service.precedence.max_wait_s = 0.02
+    with service.precedence.urgent():  # the patch outlives every pause of the batch
+        result = service.ingest(mission, at(grid, "b1", [(A, 40.0, 2.0), (B, 300.0, 6.0)]))
+    assert (result.new_cells, result.accepted, result.n_examples) == (2, 2, 2)
+    ref = reference_stats(features, [cell(grid, A), cell(grid, B)], [LN(40), LN(300)])
+    assert_stats_close(stats_of(service, mission), ref, DECODE_RTOL)
+
+
 def test_a_farther_estimate_is_ignored_and_keeps_the_model_version(
     service, mission, grid, features
 ):

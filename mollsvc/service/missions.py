@@ -13,6 +13,8 @@ import math
 import threading
 import time
 import uuid
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -32,6 +34,7 @@ from mollsvc.learning import (
     ard,
 )
 from mollsvc.ledger import CellExamples, LedgerPolicy, merge
+from mollsvc.precedence import Precedence
 from mollsvc.service.features import feature_layer_name
 from mollsvc.service.scenes import FeatureSetRegistry
 from mollsvc.store import MissionRecord, MissionStore, MissionTransaction
@@ -47,6 +50,8 @@ STATS_RTOL = 1e-9
 # how long a mission record read from the store is trusted without checking its stamp
 # (seconds): bounds how late this process sees changes made by other processes
 RECORD_TTL_S = 1.0
+# sample batches prepared (checked, mapped to cells, features read) at once by one service
+PREPARE_SLOTS = 2
 # largest accepted σ_l or σ_g (ln cost): far beyond any real noise, and σ² stays finite
 MAX_SIGMA = 1e3
 
@@ -159,6 +164,15 @@ class IngestResult:
         return asdict(self)
 
 
+@dataclass(frozen=True)
+class PreparedBatch:
+    """A batch checked, mapped to cells and with its features read: `apply` runs it in
+    the mission's transaction and returns its counts and the mission as saved."""
+
+    mission_id: str
+    apply: Callable[[MissionTransaction], tuple[IngestResult, MissionRecord]]
+
+
 @dataclass
 class Prediction:
     """Prior cost on a window of the scene grid: cost (rows, cols) float32 distance ratio
@@ -182,7 +196,9 @@ def shift_cells(offset_x: float, offset_y: float, resolution: float) -> tuple[in
 class MissionService:
     """Missions over the scenes of one data directory."""
 
-    def __init__(self, scenes: SceneStore, missions: MissionStore) -> None:
+    def __init__(
+        self, scenes: SceneStore, missions: MissionStore, prepare_slots: int = PREPARE_SLOTS
+    ) -> None:
         self.scenes = scenes
         self.missions = missions
         self.featuresets = FeatureSetRegistry(scenes.data_dir)
@@ -191,6 +207,11 @@ class MissionService:
         self._records: dict[str, tuple[MissionRecord, float]] = {}
         self._verified: set[str] = set()
         self._lock = threading.Lock()
+        # preparing a batch holds the GIL almost throughout: more batches prepared at once
+        # only add threads contending with those that serve patches, not throughput
+        self._prepare_slots = threading.BoundedSemaphore(prepare_slots)
+        # patches are urgent; sample batches pause for them between their steps
+        self.precedence = Precedence()
 
     @classmethod
     def open(
@@ -380,6 +401,27 @@ class MissionService:
         """Apply a batch in one transaction (shared with batches other threads send at the
         same time: `MissionStore.apply`), returning once it is committed; a batch id seen
         before changes nothing and returns the counts it had (with `duplicate` set)."""
+        with self.preparing():
+            prepared = self.prepare_ingest(mission_id, batch)
+        return self.commit_ingest(prepared)
+
+    @contextmanager
+    def preparing(self) -> Iterator[None]:
+        """One of the few slots for preparing a batch (parsing it too, if the caller
+        does), taken once no urgent work runs: the others wait for a free slot."""
+        with self._prepare_slots:
+            self.precedence.pause_for_urgent()
+            yield
+
+    def commit_ingest(self, prepared: PreparedBatch) -> IngestResult:
+        """Apply a prepared batch (`ingest`'s second half): returns once it is committed."""
+        result, saved = self.missions.apply(prepared.mission_id, prepared.apply)
+        self._remember(saved)
+        return result
+
+    def prepare_ingest(self, mission_id: str, batch: SampleBatch) -> PreparedBatch:
+        """Check a batch, map it to scene cells and read their features (`ingest`'s first
+        half, no writes). Callers hold `preparing()` around it, as `ingest` does."""
         if not batch.batch_id or len(batch.batch_id) > 128:
             raise InvalidSamples("batch_id must be a non-empty string of at most 128 characters")
         n = len(batch.x)
@@ -429,9 +471,11 @@ class MissionService:
         buckets = policy.bucket(batch.range_m[usable])
         # features are read before the write transaction (off the writer's critical path),
         # and again inside it only if the mission's offset changed meanwhile
+        self.precedence.pause_for_urgent()
         features = self._batch_features(scene, record, cells)
 
         def apply(txn: MissionTransaction) -> tuple[IngestResult, MissionRecord]:
+            self.precedence.pause_for_urgent()
             previous = txn.applied_batch(batch.batch_id)
             if previous is not None:
                 return IngestResult(**{**previous, "duplicate": True}), txn.record
@@ -458,6 +502,7 @@ class MissionService:
                 stats.learn(_rows_features(kept, X, update.learn), update.learn.y)
             changed = len(update.learn) > 0
             version = current.version + 1 if changed else current.version
+            self.precedence.pause_for_urgent()
             txn.write_rows(update.learn)
             result = IngestResult(
                 batch_id=batch.batch_id,
@@ -484,9 +529,7 @@ class MissionService:
             )
             return result, txn.record
 
-        result, saved = self.missions.apply(mission_id, apply)
-        self._remember(saved)
-        return result
+        return PreparedBatch(mission_id, apply)
 
     def _batch_features(
         self, scene: Scene, record: MissionRecord, cells: np.ndarray
