@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -44,6 +45,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         anyio.to_thread.current_default_thread_limiter().total_tokens = settings.request_threads
+        # the objects made so far (modules, settings, caches' keys…) live as long as the
+        # process: frozen, a full collection no longer walks them, which held the GIL, and
+        # so every request, for 130–290 ms a time under the vehicle load
+        gc.collect()
+        gc.freeze()
         if settings.embedded_worker:
             queue.start_embedded()
         bridge = None
