@@ -26,6 +26,7 @@ from sqlalchemy import (
     Engine,
     Row,
     Table,
+    bindparam,
     create_engine,
     event,
     func,
@@ -46,6 +47,20 @@ IN_CHUNK = 500
 # batches at most in one group-committed transaction
 MAX_GROUP = 32
 T = TypeVar("T")
+
+# the statements of every batch's transaction, built once: building them per call cost
+# about 1.5 ms of a batch's time on the writer (statement objects, their cache keys)
+_missions, _batches = schema.missions.c, schema.batches.c
+_MISSION_STAMP = select(_missions.version, _missions.updated_at).where(
+    _missions.id == bindparam("key")
+)
+_LOCK_MISSION = _MISSION_STAMP.with_for_update()
+_MISSION_ROW = select(schema.missions).where(_missions.id == bindparam("key"))
+_UPDATE_MISSION = update(schema.missions).where(_missions.id == bindparam("key"))
+_APPLIED_BATCH = select(_batches.counts).where(
+    _batches.mission_id == bindparam("mission"), _batches.batch_id == bindparam("batch")
+)
+_INSERT_BATCH = insert(schema.batches)
 
 
 def now() -> str:
@@ -130,10 +145,7 @@ class MissionTransaction:
     def applied_batch(self, batch_id: str) -> dict | None:
         """The stored result of `batch_id` if it was applied before, else None."""
         row = self.conn.execute(
-            select(schema.batches.c.counts).where(
-                schema.batches.c.mission_id == self.record.id,
-                schema.batches.c.batch_id == batch_id,
-            )
+            _APPLIED_BATCH, {"mission": self.record.id, "batch": batch_id}
         ).first()
         return json.loads(row.counts) if row else None
 
@@ -204,25 +216,24 @@ class MissionTransaction:
     ) -> None:
         """Mark a batch applied, with its counts and the vehicle position (scene CRS, m)."""
         self.conn.execute(
-            insert(schema.batches).values(
-                mission_id=self.record.id,
-                batch_id=batch_id,
-                version=version,
-                counts=json.dumps(counts),
-                applied_at=now(),
-                vehicle_x=None if vehicle is None else vehicle[0],
-                vehicle_y=None if vehicle is None else vehicle[1],
-            )
+            _INSERT_BATCH,
+            {
+                "mission_id": self.record.id,
+                "batch_id": batch_id,
+                "version": version,
+                "counts": json.dumps(counts),
+                "applied_at": now(),
+                "vehicle_x": None if vehicle is None else vehicle[0],
+                "vehicle_y": None if vehicle is None else vehicle[1],
+            },
         )
 
     def save(self, record: MissionRecord) -> None:
         """Store the mission's new state (statistics, offset, version, …)."""
         record = record.evolve(updated_at=now())
         values = _values(record)
-        values.pop("id")
-        self.conn.execute(
-            update(schema.missions).where(schema.missions.c.id == record.id).values(**values)
-        )
+        values["key"] = values.pop("id")
+        self.conn.execute(_UPDATE_MISSION, values)
         self.record = record
 
 
@@ -335,15 +346,12 @@ class MissionStore:
         self, conn: Connection, mission_id: str, known: MissionRecord | None
     ) -> MissionTransaction:
         """The mission's row locked in `conn`'s transaction; `known` when it is that row."""
-        t = schema.missions.c
-        query = select(t.version, t.updated_at).where(t.id == mission_id)
-        if conn.dialect.name == "postgresql":
-            query = query.with_for_update()
-        stamp = conn.execute(query).first()
+        query = _LOCK_MISSION if conn.dialect.name == "postgresql" else _MISSION_STAMP
+        stamp = conn.execute(query, {"key": mission_id}).first()
         if stamp is None:
             raise MissionNotFound(f"no mission {mission_id!r}")
         if known is None or (known.version, known.updated_at) != tuple(stamp):
-            row = conn.execute(select(schema.missions).where(t.id == mission_id)).first()
+            row = conn.execute(_MISSION_ROW, {"key": mission_id}).first()
             known = _record(row)
         return MissionTransaction(conn, known)
 
