@@ -9,7 +9,8 @@ Peak RSS of ours is measured in a fresh process per case, on the scene and on th
 tiled 2×2 (4× larger): it should stay flat.
 
 Ours runs `--repeat` times (default 3, each in a fresh process); the table gives the run
-with the median end-to-end time and the range over all runs.
+with the median end-to-end time and the range over all runs, and the share of CPU time the
+host stole from this virtual machine during each (other guests' load: it slows every run).
 
 Run: .venv/bin/python benchmarks/bench_features.py [--repeat 3]
 """
@@ -31,7 +32,7 @@ import rasterio
 from rasterio.windows import Window
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import SHARED_DATA, peak_rss_mb, print_table
+from common import SHARED_DATA, cpu_times, peak_rss_mb, print_table, steal_share
 
 AUTZEN = SHARED_DATA / "autzen" / "autzen.jpg"
 CACHE_MB = 64
@@ -150,13 +151,17 @@ def run_reference(data_dir: str, name: str) -> dict:
 
 
 def _child(kind: str, data_dir: Path, name: str) -> dict:
+    """One run in a fresh process; adds the share of CPU time the host stole meanwhile."""
+    before = cpu_times()
     out = subprocess.run(
         [sys.executable, __file__, "--child", kind, str(data_dir), name],
         check=True,
         capture_output=True,
         text=True,
     )
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    result["steal"] = steal_share(before, cpu_times())
+    return result
 
 
 def main() -> None:
@@ -202,6 +207,13 @@ def main() -> None:
             f"{ours['mpx'] / runs[-1]['seconds']:.2f}–{ours['mpx'] / runs[0]['seconds']:.2f}",
             "",
             f"median {statistics.median(ours['mpx'] / r['seconds'] for r in runs):.2f}",
+        ),
+        (
+            "  CPU stolen by the host: median run / all runs / reference",
+            f"{ours['steal']:.0%} / {min(r['steal'] for r in runs):.0%}–"
+            f"{max(r['steal'] for r in runs):.0%}",
+            f"{ref['steal']:.0%}",
+            "",
         ),
         ("4× scene end to end, Mpx/s", f"{ours4['mpx'] / ours4['seconds']:.2f}", "", ""),
         (
