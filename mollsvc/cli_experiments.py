@@ -17,6 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from mollsvc.learning import FeatureMap
 from mollsvc.plots import png_figure
 from mollsvc.service.missions import Hyperparameters, MissionService, shift_cells
 from mollsvc.service.scenes import ingest, register_sample_scene
@@ -229,6 +230,13 @@ def _cmd_learning_curve(args: argparse.Namespace) -> int:
         truth,
         everywhere,
     )
+    report["oracle_learner_mae"] = None
+    if args.learner != "seed":  # the same batch fit in the learner's own feature map
+        fmap = FeatureMap(tuple(featureset.names), learner=args.learner)
+        fitted = lc.oracle_log_cost(
+            features, truth, float(np.mean(hyper.alpha)), noise_var, fmap=fmap
+        )
+        report["oracle_learner_mae"] = lc.mae(fitted, truth, everywhere)
     report["constant_mae"] = lc.mae(np.full_like(truth, np.median(truth)), truth, everywhere)
     report["hand_trained_mae"] = None
     if training:
@@ -265,9 +273,10 @@ def _cmd_learning_curve(args: argparse.Namespace) -> int:
         print()
         return 0
     print(f"learning curve on {name} ({args.minutes:g} min of driving, MAE of ln cost)")
-    print(
-        f"  oracle batch fit {report['oracle_mae']:.3f}; constant map {report['constant_mae']:.3f}"
-    )
+    oracle = f"  oracle batch fit {report['oracle_mae']:.3f} (linear)"
+    if report["oracle_learner_mae"] is not None:
+        oracle += f", {report['oracle_learner_mae']:.3f} ({args.learner})"
+    print(f"{oracle}; constant map {report['constant_mae']:.3f}")
     if report["hand_trained_mae"] is not None:
         print(f"  hand-trained MLP ({len(training)} other scenes) {report['hand_trained_mae']:.3f}")
         below = report["moll_below_hand_trained_after_s"]

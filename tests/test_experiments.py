@@ -58,6 +58,7 @@ def test_learning_curve_with_a_hand_trained_baseline_from_another_scene(
     report = json.loads((out / "dubai-sample-learning-curve.json").read_text())
     assert report["times_s"][0] == 0 and len(report["times_s"]) == len(report["moll_mae"]) >= 3
     assert 0 < report["oracle_mae"] < report["constant_mae"]
+    assert 0 < report["oracle_learner_mae"] < report["constant_mae"]  # the experts' batch fit
     assert report["hand_trained_mae"] > 0
     with Image.open(out / "dubai-sample-learning-curve.png") as image:
         assert image.format == "PNG"
@@ -108,3 +109,28 @@ def test_prior_maps_are_scored_as_served_clipped_to_the_cost_range():
     np.testing.assert_allclose(log_errors(predicted, truth, where), [0.0, 0.0, 1.5])
     assert mae(predicted, truth, where) == 0.5
     assert np.isnan(mae(predicted, truth, np.zeros(4, bool)))
+
+
+def test_the_oracle_batch_fit_in_chunks_equals_the_closed_form_ridge_solution():
+    """Mapped and accumulated a few cells at a time, the batch fit is the ridge regression
+    β = (XᵀX/σ² + αI)⁻¹ Xᵀy/σ² on every finite cell, here with the pooled feature map."""
+    from mollsvc.learning import FeatureMap
+    from mollsvc.sim.learning_curve import oracle_log_cost
+
+    rng = np.random.default_rng(5)
+    names = ("a", "b", "gmm_0", "gmm_1", "const")
+    features = rng.uniform(-1, 1, (9, 11, 5))
+    features[..., -1] = 1.0
+    features[2, 3, 0] = np.nan  # a cell without features: no prediction
+    truth = rng.normal(3.0, 1.0, (9, 11))
+    fmap = FeatureMap(names, learner="pooled")
+    got = oracle_log_cost(features, truth, 0.1, 0.74, fmap=fmap, chunk=7)
+    flat, ok = features.reshape(-1, 5), np.isfinite(features.reshape(-1, 5)).all(axis=1)
+    X = fmap(flat[ok])
+    beta = np.linalg.solve(
+        X.T @ X / 0.74 + 0.1 * np.eye(X.shape[1]), X.T @ truth.ravel()[ok] / 0.74
+    )
+    want = np.full(flat.shape[0], np.nan)
+    want[ok] = X @ beta
+    np.testing.assert_allclose(got.ravel(), want, atol=1e-9)
+    assert np.isnan(got[2, 3])

@@ -11,6 +11,7 @@ these features allow a linear map to do).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -89,16 +90,33 @@ def hand_trained_log_cost(
 
 
 def oracle_log_cost(
-    features: NDArray, true_log_cost: NDArray, alpha: float, noise_var: float
+    features: NDArray,
+    true_log_cost: NDArray,
+    alpha: float,
+    noise_var: float,
+    fmap: Callable[[NDArray], NDArray] | None = None,
+    chunk: int = 1 << 16,
 ) -> NDArray[np.float64]:
-    """ln cost of the linear model fitted on every cell of the scene (posterior mean)."""
+    """ln cost of the model fitted on every cell of the scene (posterior mean): linear in
+    the features, or in `fmap(features)` (a learner's feature map). Cells are mapped and
+    accumulated `chunk` at a time, so an expanded map never exists for the whole scene."""
     flat = features.reshape(-1, features.shape[-1])
-    ok = np.isfinite(flat).all(axis=1)
-    stats = SufficientStats.zeros(flat.shape[1]).learn(flat[ok], true_log_cost.ravel()[ok])
+    truth = true_log_cost.ravel()
+    ok = np.flatnonzero(np.isfinite(flat).all(axis=1))
+    mapped = (lambda rows: rows) if fmap is None else fmap
+    stats = None
+    for start in range(0, len(ok), chunk):
+        rows = ok[start : start + chunk]
+        X = mapped(flat[rows])
+        stats = (stats or SufficientStats.zeros(X.shape[1])).learn(X, truth[rows])
+    out = np.full(len(flat), np.nan)
+    if stats is None:
+        return out.reshape(features.shape[:2])
     lam = stats.G / noise_var + alpha * np.eye(stats.k)
     beta = np.linalg.solve(lam, stats.b / noise_var)
-    out = np.full(len(flat), np.nan)
-    out[ok] = flat[ok] @ beta
+    for start in range(0, len(ok), chunk):
+        rows = ok[start : start + chunk]
+        out[rows] = mapped(flat[rows]) @ beta
     return out.reshape(features.shape[:2])
 
 
@@ -197,6 +215,13 @@ def plot_curve(report: dict, path) -> None:
         if report.get("hand_trained_mae") is not None:
             ax.axhline(report["hand_trained_mae"], color="C1", ls="--", label="hand-trained MLP")
         ax.axhline(report["oracle_mae"], color="C2", ls=":", label="oracle batch fit (linear)")
+        if report.get("oracle_learner_mae") is not None:
+            ax.axhline(
+                report["oracle_learner_mae"],
+                color="C3",
+                ls=":",
+                label=f"oracle batch fit ({report['learner']})",
+            )
         ax.axhline(report["constant_mae"], color="0.5", ls="-.", lw=1, label="constant map")
         ax.set_xlabel("driving time (min)")
         ax.set_ylabel("log-scale MAE on unsensed cells (ln cost)")
