@@ -6,7 +6,8 @@ one after another); a hand-trained baseline — a one-hidden-layer neural networ
 (scikit-learn MLP) trained on labelled pixels of *other* scenes in the same feature
 space, mapping features → class → cost, as the seed's human-supervised system did; and
 the oracle batch fit — the same linear model fitted on every cell of this scene (the best
-these features allow a linear map to do).
+these features allow a linear map to do), and for expanded learners the same in their
+feature map.
 """
 
 from __future__ import annotations
