@@ -6,7 +6,10 @@ stored as an int8 COG). Reference: the straightforward whole-image implementatio
 same features with cv2 filters (Gabor by 2-D `cv2.filter2D`) and scikit-learn
 `GaussianMixture.predict_proba` on every pixel, in memory, nothing written.
 Peak RSS of ours is measured in a fresh process per case, on the scene and on the scene
-tiled 2×2 (4× larger): it should stay flat.
+tiled 2×2 (4× larger): it should stay flat. Each fresh process then computes the stack once
+more with a new block cache: the cost per scene of a long-running worker, whose compiled
+kernels are already loaded (the first call in a process spends ~0.3 s importing numba's
+typing and lowering registries).
 
 Ours runs `--repeat` times (default 3, each in a fresh process); the table gives the run
 with the median end-to-end time and the range over all runs, and the share of CPU time the
@@ -97,9 +100,16 @@ def run_ours(data_dir: str, name: str) -> dict:
     compute_features(scene, featureset, progress=progress)
     total = time.perf_counter() - start
     mpx = scene.grid.width * scene.grid.height / 1e6
+    # again in this process, with a new (cold) block cache: what a long-running worker pays
+    # per scene once its compiled kernels are loaded
+    scene = SceneStore(data_dir, BlockCache(CACHE_MB << 20)).open(name)
+    start = time.perf_counter()
+    compute_features(scene, fit_feature_set(scene))
+    warm = time.perf_counter() - start
     return {
         "mpx": mpx,
         "seconds": total,
+        "warm_seconds": warm,
         "fit_s": marks["fit"],
         "blocks_s": marks["blocks"],
         "peak_rss_mb": peak_rss_mb(),
@@ -207,6 +217,12 @@ def main() -> None:
             f"{ours['mpx'] / runs[-1]['seconds']:.2f}–{ours['mpx'] / runs[0]['seconds']:.2f}",
             "",
             f"median {statistics.median(ours['mpx'] / r['seconds'] for r in runs):.2f}",
+        ),
+        (
+            "  second scene in the same process (kernels loaded), Mpx/s",
+            f"{ours['mpx'] / ours['warm_seconds']:.2f}",
+            f"{rate_ref:.2f}",
+            f"{ours['mpx'] / ours['warm_seconds'] / rate_ref:.1f}×",
         ),
         (
             "  CPU stolen by the host: median run / all runs / reference",
