@@ -163,6 +163,20 @@ def test_a_window_may_span_several_blocks(rgb: np.ndarray, tmp_path: Path) -> No
         np.testing.assert_array_equal(ds.read(), rgb)
 
 
+def test_without_an_in_kernel_copy_the_spools_are_copied_by_hand(
+    rgb: np.ndarray, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def unsupported(*args, **kwargs):
+        raise OSError(95, "Operation not supported")
+
+    monkeypatch.setattr(tiles.cog.os, "copy_file_range", unsupported)
+    path = tmp_path / "copied.tif"
+    _write(path, rgb)
+    _valid_cog(path)
+    with rasterio.open(path) as ds:
+        np.testing.assert_array_equal(ds.read(), rgb)
+
+
 def test_a_failed_write_leaves_nothing(rgb: np.ndarray, tmp_path: Path) -> None:
     path = tmp_path / "failed.tif"
     with pytest.raises(RuntimeError), CogWriter(path, GRID, 3, np.uint8) as w:

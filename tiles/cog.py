@@ -442,7 +442,7 @@ def _copy(src: BinaryIO, dst: BinaryIO, size: int) -> None:
                 raise OSError("short copy")
             copied += n
         dst.seek(0, os.SEEK_END)
-    except OSError:  # no in-kernel copy here (other file system, old kernel): copy by hand
+    except (AttributeError, OSError):  # no copy_file_range here (not Linux, old kernel, …)
         dst.seek(start)
         dst.truncate()
         src.seek(0)
