@@ -169,7 +169,7 @@ def gabor_max_response(
 
 def load_kernels() -> None:
     """Load the compiled kernels now rather than at their first real call: the first compiled
-    call in a process initialises LLVM and loads the cache (~0.2 s), which the caller can
+    call in a process imports numba's registries and loads the cache (~0.3 s), which the caller can
     overlap with I/O. Later kernels then load in milliseconds."""
     best = np.zeros((1, 1), np.float32)
     _take_max(best, best, best, best, best, best, 0.0, 1.0, 1.0, 1.0, True)

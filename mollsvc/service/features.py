@@ -155,7 +155,7 @@ def fit_feature_set(
     chunks = []
     with one_blas_thread(), ThreadPoolExecutor(workers, thread_name_prefix="fit") as pool:
         reads = [pool.submit(read, w) for w in windows]  # decoding imagery releases the GIL…
-        load_kernels()  # …while the compiled kernels load here (first use in a process: ~0.2 s)
+        load_kernels()  # …while the compiled kernels load here (first use in a process: ~0.3 s)
         for i, pixels in enumerate(pool.map(sample, range(len(windows)), reads)):
             if len(pixels):
                 chunks.append(pixels)
