@@ -48,22 +48,14 @@ def encode_patch(
         raise InvalidParameters(
             f"format=json is for radius ≤ {settings.max_json_patch_radius_m:g} m; use npy or tif"
         )
-    with service.precedence.urgent():
-        return _encode(service, settings, mission, x, y, radius, crs, fmt, scale)
+    with service.precedence.urgent():  # sample batches pause meanwhile
+        pred, grid = prior_patch(service, mission, x, y, radius, crs, settings.max_patch_radius_m)
+        return _encode(pred, grid, fmt, scale)
 
 
 def _encode(
-    service: MissionService,
-    settings: Settings,
-    mission: str,
-    x: float,
-    y: float,
-    radius: float,
-    crs: str | None,
-    fmt: str,
-    scale: str,
+    pred: Prediction, grid: GridSpec, fmt: str, scale: str
 ) -> tuple[bytes, str, dict[str, str]]:
-    pred, grid = prior_patch(service, mission, x, y, radius, crs, settings.max_patch_radius_m)
     known = np.isfinite(pred.cost)
     headers = {
         "X-Transform": ",".join(repr(v) for v in grid.transform.to_gdal()),
