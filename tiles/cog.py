@@ -54,6 +54,7 @@ from tiles.tiff import (
     ifd_bytes,
     ifd_size,
     read_ifds,
+    tag_value,
 )
 
 COG_BLOCK = 512
@@ -111,18 +112,15 @@ def _template_tags(
                 ds.write_mask(np.full((1, 1), 255, np.uint8))
         ifds = read_ifds(memfile.read())
     image = ifds[0]
-    mask = next((t for t in ifds[1:] if SUBFILE_MASK & _subfile(t)), None)
+    mask = next((t for t in ifds[1:] if SUBFILE_MASK & tag_value(t, NEW_SUBFILE_TYPE)), None)
     if with_mask and mask is None:
         raise RuntimeError("GDAL wrote no internal mask for the COG template")
     layout = {NEW_SUBFILE_TYPE, IMAGE_WIDTH, IMAGE_LENGTH, TILE_OFFSETS, TILE_BYTE_COUNTS}
     layout |= set(STRIP_TAGS)
-    strip = lambda tags: {c: t for c, t in tags.items() if c not in layout}  # noqa: E731
-    return strip(image), (strip(mask) if with_mask else None)
-
-
-def _subfile(tags: Tags) -> int:
-    tag = tags.get(NEW_SUBFILE_TYPE)
-    return int.from_bytes(tag.raw[:4], "little") if tag else 0
+    image = {c: t for c, t in image.items() if c not in layout}
+    if mask is not None:
+        mask = {c: t for c, t in mask.items() if c not in layout}
+    return image, mask
 
 
 def _reduce(data: np.ndarray, factor: int, average: bool) -> np.ndarray:
@@ -372,11 +370,13 @@ class CogWriter:
             while self._in_flight:
                 self._store(self._in_flight.popleft().result())
             spooled = [level.spool.tell() for level in self._levels]
-            classic = self._directories(big=False)
-            big = 8 + sum(ifd_size(t, False) for t in classic) + sum(spooled) > CLASSIC_TIFF_LIMIT
+            # directory sizes depend on tag counts only, not on the offsets filled in below
+            sizes = [ifd_size(t, False) for t in self._directories(big=False)]
+            big = 8 + sum(sizes) + sum(spooled) > CLASSIC_TIFF_LIMIT
+            if big:
+                sizes = [ifd_size(t, True) for t in self._directories(big=True)]
             header = 16 if big else 8
             # Data bases: smallest overview first, full resolution last.
-            sizes = [ifd_size(t, big) for t in self._directories(big)]
             base, bases = header + sum(sizes), [0] * len(self._levels)
             for li in reversed(range(len(self._levels))):
                 bases[li] = base
