@@ -1,9 +1,10 @@
 """Full feature stack over the Autzen ortho (14.2 Mpx source, 15.2 Mpx once warped to UTM):
 Mpx/s end to end and peak RSS.
 
-Ours: `mollsvc.service.features` (fit on a subsample, blockwise with halos on 2 threads,
-stored as an int8 COG). Reference: the straightforward whole-image implementation — the
-same features with cv2 filters (Gabor by 2-D `cv2.filter2D`) and scikit-learn
+Ours: `mollsvc.service.features.fit_and_compute_features`, as ingest runs it (fit on a
+subsample; blockwise with halos on 2 threads, the first blocks' raw features computed while
+the mixture fits; stored as an int8 COG). Reference: the straightforward whole-image
+implementation — the same features with cv2 filters (Gabor by 2-D `cv2.filter2D`) and scikit-learn
 `GaussianMixture.predict_proba` on every pixel, in memory, nothing written.
 Peak RSS of ours is measured in a fresh process per case, on the scene and on the scene
 tiled 2×2 (4× larger): it should stay flat. Each fresh process then computes the stack once
@@ -81,36 +82,37 @@ def _tile_2x2(src_path: Path, out: Path) -> None:
 
 def run_ours(data_dir: str, name: str) -> dict:
     """Child process: fit + compute + store the feature stack; report timings and peak RSS."""
-    from mollsvc.service.features import compute_features, fit_feature_set
+    from mollsvc.service.features import fit_and_compute_features
     from tiles.cache import BlockCache
     from tiles.store import SceneStore
 
     scene = SceneStore(data_dir, BlockCache(CACHE_MB << 20)).open(name)
     rss_before = peak_rss_mb()
     marks = {}
-    start = time.perf_counter()
-    featureset = fit_feature_set(scene)
-    marks["fit"] = time.perf_counter() - start
 
     def progress(fraction: float, message: str) -> None:
+        now = time.perf_counter() - start
+        if message.startswith("sampling"):
+            marks["sampling"] = now
         if message.startswith("writing") and "blocks" not in marks:
-            marks["blocks"] = time.perf_counter() - start
+            marks["blocks"] = now
             marks["rss_blocks_mb"] = peak_rss_mb()
 
-    compute_features(scene, featureset, progress=progress)
+    start = time.perf_counter()
+    fit_and_compute_features(scene, progress=progress)
     total = time.perf_counter() - start
     mpx = scene.grid.width * scene.grid.height / 1e6
     # again in this process, with a new (cold) block cache: what a long-running worker pays
     # per scene once its compiled kernels are loaded
     scene = SceneStore(data_dir, BlockCache(CACHE_MB << 20)).open(name)
     start = time.perf_counter()
-    compute_features(scene, fit_feature_set(scene))
+    fit_and_compute_features(scene)
     warm = time.perf_counter() - start
     return {
         "mpx": mpx,
         "seconds": total,
         "warm_seconds": warm,
-        "fit_s": marks["fit"],
+        "sampling_s": marks["sampling"],
         "blocks_s": marks["blocks"],
         "peak_rss_mb": peak_rss_mb(),
         "rss_before_mb": rss_before,
@@ -200,14 +202,14 @@ def main() -> None:
             f"{rate / rate_ref:.1f}×",
         ),
         (
-            "  fit + blocks only, Mpx/s",
+            "  sampling + mixture + blocks only, Mpx/s",
             f"{compute_rate:.2f}",
             f"{rate_ref:.2f}",
             f"{compute_rate / rate_ref:.1f}×",
         ),
         (
-            "  seconds: fit / blocks / COG",
-            f"{ours['fit_s']:.2f} / {ours['blocks_s'] - ours['fit_s']:.2f}"
+            "  seconds: sampling / mixture fit + blocks / COG",
+            f"{ours['sampling_s']:.2f} / {ours['blocks_s'] - ours['sampling_s']:.2f}"
             f" / {ours['seconds'] - ours['blocks_s']:.2f}",
             f"{ref['seconds']:.2f}",
             "",

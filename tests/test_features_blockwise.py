@@ -8,13 +8,23 @@ the stack with the scene's saved feature set, and crops the halo.
 
 from __future__ import annotations
 
+import shutil
+
 import numpy as np
 import pytest
+import rasterio
 from rasterio.windows import Window
 
 from mollsvc.features import BlockInputs, feature_stack, raw_features
-from mollsvc.service.features import FEATURE_NODATA, FEATURE_SCALE, feature_layer_name
+from mollsvc.service.features import (
+    FEATURE_NODATA,
+    FEATURE_SCALE,
+    compute_features,
+    feature_layer_name,
+    fit_feature_set,
+)
 from mollsvc.service.scenes import FeatureSetRegistry
+from tiles.store import SceneStore
 
 
 @pytest.fixture(scope="module")
@@ -83,3 +93,19 @@ def test_memberships_sum_to_one_and_the_constant_is_one(stored_and_reference):
     np.testing.assert_allclose(values[gmm].sum(axis=0), 1.0, atol=len(gmm) * 0.5 * FEATURE_SCALE)
     np.testing.assert_array_equal(values[names.index("const")], 1.0)
     assert values[: len(featureset.raw_names)].min() >= -1 and values.max() <= 1
+
+
+def test_fitting_and_computing_in_one_go_equals_fitting_then_computing(autzen_scene, tmp_path):
+    """Ingest fits and computes in one overlapped pipeline (`fit_and_compute_features`); the
+    two separate steps on a copy of the scene give the same feature set and the same pixels."""
+    store, scene, _ = autzen_scene
+    overlapped = FeatureSetRegistry(store.data_dir).load(scene.manifest["default_feature_set"])
+    shutil.copytree(scene.folder, tmp_path / "scenes" / scene.name)
+    copy = SceneStore(tmp_path).open(scene.name)
+    separate = fit_feature_set(copy, overlapped.params)
+    assert separate.to_dict() == overlapped.to_dict()
+    layer = compute_features(copy, separate)
+    with rasterio.open(scene.path(layer.name)) as a, rasterio.open(copy.path(layer.name)) as b:
+        assert a.profile == b.profile
+        assert np.array_equal(a.read(), b.read())
+        assert a.overviews(1) == b.overviews(1)

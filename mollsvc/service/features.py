@@ -4,15 +4,18 @@ Memory depends on the block size and the cache budget, not on the scene size: ea
 is read with a halo of context (real pixels inside the scene, reflected ones outside), its
 features computed exactly, the halo cropped, and the core written. Two threads compute
 blocks (OpenCV and the numba kernels release the GIL) while the caller's thread hands them,
-in order, to the COG writer, whose own threads compress tiles meanwhile.
+in order, to the COG writer, whose own threads compress tiles meanwhile. A block is computed
+in two jobs: its raw features (which need only the inputs and parameters), then its stack
+(which needs the fitted ranges and mixture); so when a feature set is fitted and applied in
+one go, the first blocks' raw features are computed while the mixture fits.
 """
 
 from __future__ import annotations
 
-import threading
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
+from itertools import islice
 
 import cv2
 import numpy as np
@@ -118,23 +121,24 @@ def _fit_windows(scene: Scene, seed: int) -> list[Window]:
     return [Window(int(c), int(r), size_c, size_r) for r, c in zip(rows, cols, strict=True)]
 
 
-def fit_feature_set(
-    scene: Scene,
-    params: FeatureParams | None = None,
-    *,
-    workers: int = 2,
-    progress: Progress = _no_progress,
-) -> FeatureSet:
-    """Fit rescale ranges and the mixture on a reproducible subsample of the scene.
-
-    The subsample: `FIT_WINDOWS` windows of `FIT_WINDOW` px at seeded positions, then
-    `params.mixture_samples` valid pixels drawn (seeded) from them.
-    """
-    _tune_for_blocks()
-    params = params or FeatureParams()
+def _fit_inputs(scene: Scene) -> tuple[str, ...]:
     inputs = scene_inputs(scene)
     if not any(k in inputs for k in ("image", "bw")):
         raise InvalidInput(f"scene {scene.name!r} has no imagery to compute features from")
+    return inputs
+
+
+def _fit_samples(
+    scene: Scene,
+    params: FeatureParams,
+    inputs: tuple[str, ...],
+    pool: ThreadPoolExecutor,
+    progress: Progress,
+) -> tuple[tuple[str, ...], np.ndarray, np.ndarray, np.ndarray]:
+    """The reproducible subsample a feature set is fitted on: `FIT_WINDOWS` windows of
+    `FIT_WINDOW` px at seeded positions, then `params.mixture_samples` valid pixels drawn
+    (seeded) from them. Returns raw feature names, their (low, high) ranges, and the
+    samples rescaled with them (n, k_raw) float32."""
     resolution = scene.grid.resolution
     halo = params.halo_px(resolution)
     windows = _fit_windows(scene, params.seed)
@@ -153,55 +157,64 @@ def fit_feature_set(
         return pixels[np.sort(take)]
 
     chunks = []
-    with one_blas_thread(), ThreadPoolExecutor(workers, thread_name_prefix="fit") as pool:
-        reads = [pool.submit(read, w) for w in windows]  # decoding imagery releases the GIL…
-        load_kernels()  # …while the compiled kernels load here (first use in a process: ~0.3 s)
-        for i, pixels in enumerate(pool.map(sample, range(len(windows)), reads)):
-            if len(pixels):
-                chunks.append(pixels)
-            progress((i + 1) / len(windows), "sampling features")
-        if not chunks:
-            raise InvalidInput(f"scene {scene.name!r} has no valid pixels to fit features on")
-        samples = np.concatenate(chunks).astype(np.float64)
-        names = raw_feature_names(inputs, params)
-        low, high = ranges_from_samples(samples, params.range_percentiles)
-        scaled = rescale(samples.T.astype(np.float32), low, high).T
-        # the mixture fit runs on one core: the other decodes the blocks computed first
-        stop = threading.Event()
-        warming = pool.submit(_warm_first_blocks, scene, inputs, stop)
-        try:
-            mixture = MixtureModel.fit(scaled, params.mixture_components, params.seed)
-        finally:
-            stop.set()
-            warming.result()
+    reads = [pool.submit(read, w) for w in windows]  # decoding imagery releases the GIL…
+    load_kernels()  # …while the compiled kernels load here (first use in a process: ~0.3 s)
+    for i, pixels in enumerate(pool.map(sample, range(len(windows)), reads)):
+        if len(pixels):
+            chunks.append(pixels)
+        progress((i + 1) / len(windows), "sampling features")
+    if not chunks:
+        raise InvalidInput(f"scene {scene.name!r} has no valid pixels to fit features on")
+    samples = np.concatenate(chunks).astype(np.float64)
+    low, high = ranges_from_samples(samples, params.range_percentiles)
+    scaled = rescale(samples.T.astype(np.float32), low, high).T
+    return raw_feature_names(inputs, params), low, high, scaled
+
+
+def _fit(
+    scene: Scene,
+    params: FeatureParams,
+    inputs: tuple[str, ...],
+    pool: ThreadPoolExecutor,
+    progress: Progress,
+) -> FeatureSet:
+    names, low, high, scaled = _fit_samples(scene, params, inputs, pool, progress)
+    mixture = MixtureModel.fit(scaled, params.mixture_components, params.seed)
     return FeatureSet(params, inputs, names, low, high, mixture)
 
 
-def _warm_first_blocks(scene: Scene, inputs: tuple[str, ...], stop: threading.Event) -> None:
-    """Decode the input layers' blocks into the block cache in the order `compute_features`
-    reads them (rows of blocks), up to half the cache's budget, until `stop` is set."""
-    readers = [scene.reader(name) for name in inputs]
-    first = readers[0]
-    budget = scene.cache.max_bytes // 2
-    for row in range(-(-first.height // first.block_rows)):
-        for col in range(-(-first.width // first.block_cols)):
-            for reader in readers:
-                if stop.is_set() or budget <= 0:
-                    return
-                block = reader.block(row, col)
-                budget -= block.data.nbytes + np.ma.getmaskarray(block).nbytes
+def fit_feature_set(
+    scene: Scene,
+    params: FeatureParams | None = None,
+    *,
+    workers: int = 2,
+    progress: Progress = _no_progress,
+) -> FeatureSet:
+    """Fit rescale ranges and the mixture on a reproducible subsample of the scene
+    (`_fit_samples`). `fit_and_compute_features` fits the same set and also computes it."""
+    _tune_for_blocks()
+    inputs = _fit_inputs(scene)
+    with one_blas_thread(), ThreadPoolExecutor(workers, thread_name_prefix="fit") as pool:
+        return _fit(scene, params or FeatureParams(), inputs, pool, progress)
 
 
-def _block_stack(
-    scene: Scene, featureset: FeatureSet, core: Window, haloed: Window, halo: int
-) -> np.ndarray:
-    block = read_block_inputs(scene, haloed, featureset.inputs)
-    raw = raw_features(block, featureset.params, scene.grid.resolution)
+def _block_raw(
+    scene: Scene, params: FeatureParams, inputs: tuple[str, ...], haloed: Window
+) -> tuple[np.ndarray, np.ndarray]:
+    """Raw features (k_raw, rows, cols) and validity of one haloed block: they depend on the
+    inputs and parameters only, not on the fitted ranges or mixture."""
+    block = read_block_inputs(scene, haloed, inputs)
+    return raw_features(block, params, scene.grid.resolution), block.valid
+
+
+def _block_stack(raw_block: Future, featureset: FeatureSet, core: Window, halo: int) -> np.ndarray:
+    """The stored (int8) stack of one block's core from its raw features (a `_block_raw`
+    future, submitted to the same pool earlier, so waiting on it cannot deadlock)."""
+    raw, valid = raw_block.result()
     rows = slice(halo, halo + int(core.height))
     cols = slice(halo, halo + int(core.width))
-    stack = feature_stack(raw[:, rows, cols], featureset)
-    stored = _quantise(stack)
-    valid = block.valid[rows, cols]
+    stored = _quantise(feature_stack(raw[:, rows, cols], featureset))
+    valid = valid[rows, cols]
     if not valid.all():
         np.copyto(stored, np.int8(FEATURE_NODATA), where=~valid)  # 5× a boolean index
     return stored
@@ -214,15 +227,9 @@ def _quantise(stack: np.ndarray) -> np.ndarray:
     return cv2.multiply(flat, 1.0 / FEATURE_SCALE, dtype=cv2.CV_8S).reshape(stack.shape)
 
 
-def _bounded_map(pool: ThreadPoolExecutor, fn: Callable, items: list, in_flight: int) -> Iterator:
-    """`pool.map` that keeps at most `in_flight` results pending (bounds memory)."""
-    pending: deque = deque()
-    for item in items:
-        pending.append(pool.submit(fn, *item))
-        if len(pending) >= in_flight:
-            yield pending.popleft().result()
-    while pending:
-        yield pending.popleft().result()
+# Raw features of this many blocks may be computed ahead of the fitted mixture (~8 MiB each
+# for a 512-px block of 7 raw features): they occupy the core the mixture fit leaves idle.
+RAW_AHEAD_OF_FIT = 8
 
 
 def compute_features(
@@ -243,31 +250,105 @@ def compute_features(
             f"scene {scene.name!r} has {', '.join(scene_inputs(scene))}"
         )
     _tune_for_blocks()
-    grid = scene.grid
-    halo = featureset.params.halo_px(grid.resolution)
-    blocks = list(grid.blocks(COG_BLOCK, halo))
-    name = feature_layer_name(featureset.id)
-    path = scene.folder / f"{name}.tif"
-    names = featureset.names
     with (
         one_blas_thread(),
         ThreadPoolExecutor(workers, thread_name_prefix="features") as pool,
-        CogWriter(
-            path,
-            grid,
-            len(names),
-            np.int8,
-            nodata=FEATURE_NODATA,
-            descriptions=names,
-            scales=[FEATURE_SCALE] * len(names),
-            offsets=[0.0] * len(names),
-        ) as writer,
     ):
-        jobs = [(scene, featureset, core, haloed, halo) for core, haloed in blocks]
-        for i, stored in enumerate(_bounded_map(pool, _block_stack, jobs, 2 * workers)):
-            writer.write(blocks[i][0], stored)
-            progress((i + 1) / len(blocks), "computing features")
+        fitted: Future = Future()
+        fitted.set_result(featureset)
+        return _compute(
+            scene, featureset.params, featureset.inputs, fitted, pool, workers, progress
+        )
+
+
+def fit_and_compute_features(
+    scene: Scene,
+    params: FeatureParams | None = None,
+    *,
+    workers: int = 2,
+    progress: Progress = _no_progress,
+) -> tuple[FeatureSet, Layer]:
+    """`fit_feature_set` then `compute_features`, overlapped: while the mixture fits (one
+    core), the other computes the raw features of the first blocks, which do not depend on
+    the fit. Same feature set and layer as the two calls in turn."""
+    _tune_for_blocks()
+    params = params or FeatureParams()
+    inputs = _fit_inputs(scene)
+    with one_blas_thread(), ThreadPoolExecutor(workers, thread_name_prefix="features") as pool:
+        names, low, high, scaled = _fit_samples(
+            scene, params, inputs, pool, lambda f, m: progress(0.1 * f, m)
+        )
+
+        def fit_mixture() -> FeatureSet:
+            mixture = MixtureModel.fit(scaled, params.mixture_components, params.seed)
+            return FeatureSet(params, inputs, names, low, high, mixture)
+
+        fitted = pool.submit(fit_mixture)
+        layer = _compute(
+            scene, params, inputs, fitted, pool, workers, lambda f, m: progress(0.1 + 0.9 * f, m)
+        )
+        return fitted.result(), layer
+
+
+def _compute(
+    scene: Scene,
+    params: FeatureParams,
+    inputs: tuple[str, ...],
+    fitted: Future,
+    pool: ThreadPoolExecutor,
+    workers: int,
+    progress: Progress,
+) -> Layer:
+    """The block pipeline: raw features of each block (up to `RAW_AHEAD_OF_FIT` ahead while
+    `fitted` — a FeatureSet future — is pending), then its stack, handed in order to the COG
+    writer. At most a few blocks are in flight, so memory does not grow with the scene.
+
+    Every stack job waits on a raw job submitted to the same pool before it, so pool threads
+    never wait on work queued behind them.
+    """
+    grid = scene.grid
+    halo = params.halo_px(grid.resolution)
+    blocks = list(grid.blocks(COG_BLOCK, halo))
+    to_read = iter(blocks)
+    raws: deque[Future] = deque()
+
+    def read_ahead(count: int) -> None:
+        for _, haloed in islice(to_read, max(0, count - len(raws))):
+            raws.append(pool.submit(_block_raw, scene, params, inputs, haloed))
+
+    read_ahead(RAW_AHEAD_OF_FIT)
+    featureset: FeatureSet = fitted.result()
+    name = feature_layer_name(featureset.id)
+    names = featureset.names
+    in_flight = 2 * workers
+    with CogWriter(
+        scene.folder / f"{name}.tif",
+        grid,
+        len(names),
+        np.int8,
+        nodata=FEATURE_NODATA,
+        descriptions=names,
+        scales=[FEATURE_SCALE] * len(names),
+        offsets=[0.0] * len(names),
+    ) as writer:
+        stacks: deque[tuple[Window, Future]] = deque()
+        written = 0
+
+        def write_oldest() -> None:
+            nonlocal written
+            core, stack = stacks.popleft()
+            writer.write(core, stack.result())
+            written += 1
+            progress(written / len(blocks), "computing features")
+
+        for core, _ in blocks:
+            read_ahead(in_flight)
+            stacks.append((core, pool.submit(_block_stack, raws.popleft(), featureset, core, halo)))
+            if len(stacks) >= in_flight:
+                write_oldest()
+        while stacks:
+            write_oldest()
         progress(1.0, "writing feature COG")
-    layer = Layer(name, path.name, "features", names, featureset.id)
+    layer = Layer(name, f"{name}.tif", "features", names, featureset.id)
     scene.add_layer(layer)
     return layer

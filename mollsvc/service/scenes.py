@@ -16,7 +16,11 @@ from rasterio.enums import Resampling
 
 from mollsvc.features import FeatureParams, FeatureSet
 from mollsvc.sample import sample_scene
-from mollsvc.service.features import compute_features, feature_layer_name, fit_feature_set
+from mollsvc.service.features import (
+    compute_features,
+    feature_layer_name,
+    fit_and_compute_features,
+)
 from tiles.errors import InvalidInput
 from tiles.ingest import AssignedGeoref, InputRaster, ingest_scene
 from tiles.store import Scene, SceneStore, write_json_atomic
@@ -92,10 +96,11 @@ def ingest(
     registry = FeatureSetRegistry(store.data_dir)
 
     def finalize(scene: Scene, report: Progress) -> None:
-        fitted = featureset or fit_feature_set(
-            scene, params, progress=lambda f, m: report(0.1 * f, m)
-        )
-        compute_features(scene, fitted, progress=lambda f, m: report(0.1 + 0.9 * f, m))
+        if featureset is None:
+            fitted, _ = fit_and_compute_features(scene, params, progress=report)
+        else:
+            fitted = featureset
+            compute_features(scene, fitted, progress=report)
         scene.manifest["default_feature_set"] = fitted.id
         write_json_atomic(scene.folder / "scene.json", scene.manifest)
         registry.save(fitted)
