@@ -39,7 +39,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     if settings.register_sample:
         register_sample_scene(service.scenes)
     queue = JobQueue(settings, service)
-    tile_service = TileService(service, settings.tile_cache_mb * 1024 * 1024)
+    tile_service = TileService(
+        service, settings.tile_cache_mb * 1024 * 1024, settings.tile_render_threads
+    )
     metrics = Metrics({"blocks": service.scenes.cache.stats, "tiles": tile_service.encoded.stats})
 
     @asynccontextmanager

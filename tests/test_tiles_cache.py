@@ -22,7 +22,17 @@ from tiles.reader import RasterReader
 
 BLOCK = 64
 BANDS = 3
-FULL_BLOCK_BYTES = BANDS * BLOCK * BLOCK * 2  # uint8 data + bool mask
+FULL_BLOCK_BYTES = BANDS * BLOCK * BLOCK * 2  # uint8 data + bool mask, per band
+
+
+def held_bytes(whole: np.ma.MaskedArray, block_row: int, block_col: int) -> int:
+    """Bytes the cache should count for one decoded block, from rasterio's own masked read:
+    the uint8 pixels, and the mask — one band of it when every band's mask is the same."""
+    rows = slice(block_row * BLOCK, (block_row + 1) * BLOCK)
+    cols = slice(block_col * BLOCK, (block_col + 1) * BLOCK)
+    mask = np.ma.getmaskarray(whole)[:, rows, cols]
+    shared = bool((mask[1:] == mask[0]).all())
+    return mask.size + (mask[0].size if shared else mask.size)
 
 
 @pytest.fixture(scope="module")
@@ -144,7 +154,7 @@ def test_band_selection_reads_the_requested_bands_in_order(tiled):
 
 
 def test_hit_and_miss_counts_of_scripted_reads(tiled):
-    path, _ = tiled
+    path, whole = tiled
     cache = BlockCache(1 << 24)
     reader = RasterReader(path, cache)
     reader.read(Window(10, 10, 20, 20))  # block (0, 0)
@@ -154,13 +164,13 @@ def test_hit_and_miss_counts_of_scripted_reads(tiled):
     reader.read(Window(0, 0, 128, 128))  # the same four blocks
     stats = cache.stats()
     assert (stats.hits, stats.misses, stats.evictions, stats.entries) == (5, 4, 0, 4)
-    assert stats.bytes == 4 * FULL_BLOCK_BYTES
+    assert stats.bytes == sum(held_bytes(whole, r, c) for r in (0, 1) for c in (0, 1))
     assert stats.hit_rate == pytest.approx(5 / 9)
 
 
 def test_budget_of_two_blocks_evicts_one_when_a_third_block_is_read(tiled):
     path, whole = tiled
-    cache = BlockCache(2 * FULL_BLOCK_BYTES)
+    cache = BlockCache(sum(held_bytes(whole, 0, c) for c in (0, 1, 2)) - 1)
     reader = RasterReader(path, cache)
     for col in (0, 1, 2):  # blocks (0, 0), (0, 1), (0, 2)
         reader.read(Window(col * BLOCK + 3, 3, 10, 10))
@@ -186,7 +196,7 @@ def test_cache_never_holds_more_than_its_budget_over_thousands_of_random_reads(t
         assert_read_equals(got, whole, window)
     stats = cache.stats()
     assert stats.hits + stats.misses == requests
-    assert stats.evictions > 0 and stats.entries <= 2
+    assert stats.evictions > 0
 
 
 def test_concurrent_reads_from_eight_threads_are_correct_and_counted(tiled):
@@ -222,7 +232,7 @@ def test_concurrent_reads_from_eight_threads_are_correct_and_counted(tiled):
 
 def test_block_larger_than_the_budget_is_returned_but_not_kept(tiled):
     path, whole = tiled
-    cache = BlockCache(FULL_BLOCK_BYTES - 1)
+    cache = BlockCache(held_bytes(whole, 0, 0) - 1)
     reader = RasterReader(path, cache)
     window = Window(5, 5, 30, 30)
     for _ in range(2):
@@ -389,3 +399,23 @@ def test_clear_drops_entries_but_keeps_counters():
 def test_negative_budget_is_rejected():
     with pytest.raises(ValueError, match="budget"):
         BlockCache(-1)
+
+
+def test_a_mask_every_band_shares_is_held_once(tiled):
+    """Blocks whose bands are all masked alike (the no-data patch, or no zeros at all) keep
+    one mask band, broadcast; blocks where the bands' zeros differ keep all; reads are the
+    same either way."""
+    path, whole = tiled
+    masks = np.ma.getmaskarray(whole)
+    blocks = [
+        (r, c) for r in range(masks.shape[1] // BLOCK) for c in range(masks.shape[2] // BLOCK)
+    ]
+    shared = [held_bytes(whole, r, c) < FULL_BLOCK_BYTES for r, c in blocks]
+    assert any(shared) and not all(shared)  # the raster has both kinds
+    reader = RasterReader(path, BlockCache(1 << 26))
+    for (r, c), is_shared in zip(blocks, shared, strict=True):
+        block = reader.block(r, c)
+        assert array_nbytes(block) == held_bytes(whole, r, c)
+        assert (np.ma.getmask(block).strides[0] == 0) == is_shared
+        window = Window(c * BLOCK, r * BLOCK, BLOCK, BLOCK)
+        assert_read_equals(reader.read(window), whole, window)

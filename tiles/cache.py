@@ -7,6 +7,7 @@ mask) count against the budget. Concurrent misses of the same key decode once.
 
 from __future__ import annotations
 
+import math
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Hashable
@@ -35,11 +36,17 @@ class CacheStats:
 
 
 def array_nbytes(value: np.ndarray) -> int:
-    """Bytes held by an array, counting a masked array's mask."""
-    nbytes = value.nbytes
+    """Bytes held by an array, counting a masked array's mask; an axis broadcast (stride 0,
+    e.g. one mask band shared by all) counts once."""
+    nbytes = _held_bytes(np.ma.getdata(value))
     if isinstance(value, np.ma.MaskedArray) and value.mask is not np.ma.nomask:
-        nbytes += np.ma.getmaskarray(value).nbytes
+        nbytes += _held_bytes(np.ma.getmaskarray(value))
     return nbytes
+
+
+def _held_bytes(array: np.ndarray) -> int:
+    held = (n for n, step in zip(array.shape, array.strides, strict=True) if step)
+    return math.prod(held) * array.itemsize
 
 
 def _freeze(value: np.ndarray) -> None:

@@ -20,6 +20,16 @@ from rasterio.windows import Window
 from tiles.cache import BlockCache
 
 
+def shared_band_mask(mask: np.ndarray) -> np.ndarray:
+    """A (bands, rows, cols) mask as one band broadcast over all when every band's is the
+    same (a feature stack's nodata, a dataset mask): a 14-band block then holds 1/14 of the
+    mask bytes in the cache. Read-only where broadcast."""
+    mask = np.asarray(mask, bool)
+    if mask.ndim != 3 or mask.shape[0] < 2 or not (mask[1:] == mask[0]).all():
+        return mask
+    return np.broadcast_to(mask[:1], mask.shape)
+
+
 class RasterReader:
     """Reads windows of one raster through a shared `BlockCache`; safe to use from many threads.
 
@@ -82,12 +92,13 @@ class RasterReader:
         ds = self._acquire()
         try:
             if not self._mask_by_nodata:
-                return ds.read(window=window, masked=True)
+                block = ds.read(window=window, masked=True)
+                return np.ma.MaskedArray(block.data, mask=shared_band_mask(block.mask))
             data = ds.read(window=window)
         finally:
             self._handles.put(ds)
         mask = np.isnan(data) if math.isnan(self.nodata) else data == data.dtype.type(self.nodata)
-        return np.ma.MaskedArray(data, mask=mask)
+        return np.ma.MaskedArray(data, mask=shared_band_mask(mask))
 
     def block(self, block_row: int, block_col: int) -> np.ma.MaskedArray:
         """One decoded block (bands, rows, cols), from the cache; read-only."""
@@ -109,6 +120,9 @@ class RasterReader:
             fill = np.nan if self.nodata is None else self.nodata
         data = np.full((len(band_idx), height, width), fill, dtype=self.dtype)
         mask = np.ones((len(band_idx), height, width), dtype=bool)
+        # a run of consecutive bands is sliced: a list index would gather a temporary copy
+        run = band_idx and band_idx == list(range(band_idx[0], band_idx[0] + len(band_idx)))
+        bands_src = slice(band_idx[0], band_idx[0] + len(band_idx)) if run else band_idx
         r0, r1 = max(row0, 0), min(row0 + height, self.height)
         c0, c1 = max(col0, 0), min(col0 + width, self.width)
         if r0 < r1 and c0 < c1:
@@ -118,7 +132,7 @@ class RasterReader:
                     by0, bx0 = br * self.block_rows, bc * self.block_cols
                     y0, y1 = max(r0, by0), min(r1, by0 + blk.shape[1])
                     x0, x1 = max(c0, bx0), min(c1, bx0 + blk.shape[2])
-                    src = (band_idx, slice(y0 - by0, y1 - by0), slice(x0 - bx0, x1 - bx0))
+                    src = (bands_src, slice(y0 - by0, y1 - by0), slice(x0 - bx0, x1 - bx0))
                     dst = (slice(None), slice(y0 - row0, y1 - row0), slice(x0 - col0, x1 - col0))
                     data[dst] = np.ma.getdata(blk)[src]
                     mask[dst] = np.ma.getmaskarray(blk)[src]
