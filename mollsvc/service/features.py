@@ -171,14 +171,15 @@ def _fit_samples(
     return raw_feature_names(inputs, params), low, high, scaled
 
 
-def _fit(
-    scene: Scene,
+def _fitted_set(
     params: FeatureParams,
     inputs: tuple[str, ...],
-    pool: ThreadPoolExecutor,
-    progress: Progress,
+    names: tuple[str, ...],
+    low: np.ndarray,
+    high: np.ndarray,
+    scaled: np.ndarray,
 ) -> FeatureSet:
-    names, low, high, scaled = _fit_samples(scene, params, inputs, pool, progress)
+    """The feature set of `_fit_samples`' result: the mixture fitted on the samples."""
     mixture = MixtureModel.fit(scaled, params.mixture_components, params.seed)
     return FeatureSet(params, inputs, names, low, high, mixture)
 
@@ -194,8 +195,9 @@ def fit_feature_set(
     (`_fit_samples`). `fit_and_compute_features` fits the same set and also computes it."""
     _tune_for_blocks()
     inputs = _fit_inputs(scene)
+    params = params or FeatureParams()
     with one_blas_thread(), ThreadPoolExecutor(workers, thread_name_prefix="fit") as pool:
-        return _fit(scene, params or FeatureParams(), inputs, pool, progress)
+        return _fitted_set(params, inputs, *_fit_samples(scene, params, inputs, pool, progress))
 
 
 def _block_raw(
@@ -275,15 +277,8 @@ def fit_and_compute_features(
     params = params or FeatureParams()
     inputs = _fit_inputs(scene)
     with one_blas_thread(), ThreadPoolExecutor(workers, thread_name_prefix="features") as pool:
-        names, low, high, scaled = _fit_samples(
-            scene, params, inputs, pool, lambda f, m: progress(0.1 * f, m)
-        )
-
-        def fit_mixture() -> FeatureSet:
-            mixture = MixtureModel.fit(scaled, params.mixture_components, params.seed)
-            return FeatureSet(params, inputs, names, low, high, mixture)
-
-        fitted = pool.submit(fit_mixture)
+        sampled = _fit_samples(scene, params, inputs, pool, lambda f, m: progress(0.1 * f, m))
+        fitted = pool.submit(_fitted_set, params, inputs, *sampled)
         layer = _compute(
             scene, params, inputs, fitted, pool, workers, lambda f, m: progress(0.1 + 0.9 * f, m)
         )
