@@ -43,7 +43,6 @@ from mollsvc.ledger import CellExamples
 from mollsvc.store import schema
 from mollsvc.store.group_commit import GroupCommit, Job
 
-IN_CHUNK = 500
 # batches at most in one group-committed transaction
 MAX_GROUP = 32
 T = TypeVar("T")
