@@ -165,6 +165,23 @@ def _transformer(src: str, dst: str) -> Transformer:
     return Transformer.from_crs(src, dst, always_xy=True)
 
 
+_WKT: dict[int, tuple[CRS, str]] = {}
+
+
+def _crs_text(crs: CRS | str) -> str:
+    """The WKT of a CRS object, remembered per object (CRS objects are immutable, and a
+    scene's is exported for every batch, patch and tile: ~23 µs each time), or a string."""
+    if not isinstance(crs, CRS):
+        return str(crs)
+    known = _WKT.get(id(crs))
+    if known is not None and known[0] is crs:
+        return known[1]
+    if len(_WKT) >= 256:
+        _WKT.clear()
+    text = _WKT[id(crs)] = (crs, crs.to_wkt())
+    return text[1]
+
+
 def transform_xy(
     x: np.ndarray, y: np.ndarray, src: CRS | str, dst: CRS | str
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -172,8 +189,7 @@ def transform_xy(
 
     The one CRS conversion of the project; raises InvalidInput for an unknown CRS.
     """
-    src_s = src.to_wkt() if isinstance(src, CRS) else str(src)
-    dst_s = dst.to_wkt() if isinstance(dst, CRS) else str(dst)
+    src_s, dst_s = _crs_text(src), _crs_text(dst)
     if src_s == dst_s:
         return np.asarray(x, np.float64), np.asarray(y, np.float64)
     try:
