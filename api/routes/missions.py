@@ -122,13 +122,11 @@ async def post_samples(
         )
 
     def ingest() -> IngestResult:
-        with service.preparing():
-            prepared = service.prepare_ingest(mission, _batch(body, kind, request.query_params))
-        return service.commit_ingest(prepared)
+        return service.ingest(mission, lambda: _batch(body, kind, request.query_params))
 
     # parsing and ingest on their own threads: a batch waiting for its commit holds neither
     # the event loop nor one of the threads that serve patches and tiles; parsing and
-    # preparing (GIL-bound) take one of the service's few `preparing` slots, and pause
+    # preparing (GIL-bound) take one of the service's few preparing slots, and pause
     # while patches are computed (`MissionService.precedence`)
     result = await anyio.to_thread.run_sync(ingest, limiter=request.app.state.ingest_limiter)
     if not result.duplicate:

@@ -13,8 +13,7 @@ import math
 import threading
 import time
 import uuid
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -398,31 +397,27 @@ class MissionService:
 
     # --- ingest ---------------------------------------------------------------------------
 
-    def ingest(self, mission_id: str, batch: SampleBatch) -> IngestResult:
+    def ingest(
+        self, mission_id: str, batch: SampleBatch | Callable[[], SampleBatch]
+    ) -> IngestResult:
         """Apply a batch in one transaction (shared with batches other threads send at the
         same time: `MissionStore.apply`), returning once it is committed; a batch id seen
-        before changes nothing and returns the counts it had (with `duplicate` set)."""
-        with self.preparing():
-            prepared = self.prepare_ingest(mission_id, batch)
-        return self.commit_ingest(prepared)
+        before changes nothing and returns the counts it had (with `duplicate` set).
 
-    @contextmanager
-    def preparing(self) -> Iterator[None]:
-        """One of the few slots for preparing a batch (parsing it too, if the caller
-        does), taken once no urgent work runs: the others wait for a free slot."""
+        `batch` may be a function that parses it: it is then called in the preparing slot,
+        as parsing holds the GIL too. Preparing (checks, cells, features; no writes) takes
+        one of `PREPARE_SLOTS` slots once no urgent work runs, and pauses for urgent work
+        between its steps; the commit waits for its group outside the slot.
+        """
         with self._prepare_slots:
             self.precedence.pause_for_urgent()
-            yield
-
-    def commit_ingest(self, prepared: PreparedBatch) -> IngestResult:
-        """Apply a prepared batch (`ingest`'s second half): returns once it is committed."""
+            prepared = self._prepare_ingest(mission_id, batch() if callable(batch) else batch)
         result, saved = self.missions.apply(prepared.mission_id, prepared.apply)
         self._remember(saved)
         return result
 
-    def prepare_ingest(self, mission_id: str, batch: SampleBatch) -> PreparedBatch:
-        """Check a batch, map it to scene cells and read their features (`ingest`'s first
-        half, no writes). Callers hold `preparing()` around it, as `ingest` does."""
+    def _prepare_ingest(self, mission_id: str, batch: SampleBatch) -> PreparedBatch:
+        """Check a batch, map it to scene cells and read their features (no writes)."""
         if not batch.batch_id or len(batch.batch_id) > 128:
             raise InvalidSamples("batch_id must be a non-empty string of at most 128 characters")
         n = len(batch.x)
