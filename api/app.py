@@ -22,6 +22,7 @@ from mollsvc.service.missions import MissionService
 from mollsvc.service.scenes import register_sample_scene
 from mollsvc.service.tiles import TileService
 from tiles.colormaps import UnknownColormap
+from tiles.kernels import load_kernels
 from tiles.web import TileOutsideTMS, UnsupportedTMS
 from workers.queue import JobQueue, UnknownJobKind
 from workers.records import JobNotFound
@@ -39,14 +40,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     if settings.register_sample:
         register_sample_scene(service.scenes)
     queue = JobQueue(settings, service)
-    tile_service = TileService(
-        service, settings.tile_cache_mb * 1024 * 1024, settings.tile_render_threads
-    )
+    tile_service = TileService(service, settings.tile_cache_mb * 1024 * 1024)
     metrics = Metrics({"blocks": service.scenes.cache.stats, "tiles": tile_service.encoded.stats})
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         anyio.to_thread.current_default_thread_limiter().total_tokens = settings.request_threads
+        load_kernels()
         # the objects made so far (modules, settings, caches' keys…) live as long as the
         # process: frozen, a full collection no longer walks them, which held the GIL, and
         # so every request, for 130–290 ms a time under the vehicle load
@@ -76,6 +76,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.metrics = metrics
     app.state.tiles = tile_service
     app.state.ingest_limiter = anyio.CapacityLimiter(settings.ingest_threads)
+    app.state.render_limiter = anyio.CapacityLimiter(settings.tile_render_threads)
     for router in (
         health.router,
         scenes.router,

@@ -19,6 +19,7 @@ from rasterio.windows import Window
 from tiles.cache import BlockCache
 from tiles.errors import InvalidInput
 from tiles.grid import GridSpec
+from tiles.kernels import warp_nearest
 from tiles.reader import RasterReader
 from tiles.web import (
     SCENE_GRID_ID,
@@ -351,3 +352,31 @@ def test_concurrent_rendering_equals_serial(autzen):
         np.testing.assert_array_equal(a.mask, b.mask)
         np.testing.assert_array_equal(a.data, b.data)
     assert shared.cache.stats().evictions > 0
+
+
+def test_warp_kernel_gathers_the_pixel_under_each_position_and_masks_the_rest():
+    rng = np.random.default_rng(3)
+    values = rng.integers(0, 256, (3, 40, 50), dtype=np.uint8)
+    missing = np.zeros(values.shape, bool)
+    missing[1, 7, 9] = True  # one band missing masks the pixel in every band
+    size, control = 32, 5
+    # an affine map from tile pixel (i, j) to source (col, row), given at the control pixels
+    at = np.linspace(0, size - 1, control)
+    jj, ii = np.meshgrid(at, at)
+    cols, rows = 3.2137 + 1.3071 * jj + 0.1013 * ii, -2.4917 + 1.1093 * ii + 0.0517 * jj
+    cols[0, 0] = np.nan  # a failed transform: the control cell it spans has no positions
+    data, mask = warp_nearest(values, missing, cols, rows, size)
+
+    j, i = np.meshgrid(np.arange(size), np.arange(size))
+    col, row = 3.2137 + 1.3071 * j + 0.1013 * i, -2.4917 + 1.1093 * i + 0.0517 * j
+    c, r = np.floor(col).astype(int), np.floor(row).astype(int)
+    inside = (c >= 0) & (c < 50) & (r >= 0) & (r < 40)
+    step = (control - 1) / (size - 1)
+    expected_mask = ~inside | ((i * step < 1) & (j * step < 1))
+    expected_mask[inside] |= missing.any(axis=0)[r[inside], c[inside]]
+    expected = np.where(expected_mask, 0, values[:, r.clip(0, 39), c.clip(0, 49)])
+    # positions within rounding of a pixel edge may fall either side
+    clear = (np.abs(col - np.round(col)) > 1e-9) & (np.abs(row - np.round(row)) > 1e-9)
+    assert clear.mean() > 0.99 and expected_mask[clear].sum() > 100
+    np.testing.assert_array_equal(mask[clear], expected_mask[clear])
+    np.testing.assert_array_equal(data[:, clear], expected[:, clear])

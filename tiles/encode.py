@@ -1,7 +1,7 @@
 """Tile encoders: PNG (RGBA and palette), float16 NPY and GeoTIFF, mostly off the GIL.
 
 The bulk of each encoder runs in code that releases the GIL, so threads encoding tiles run
-in parallel: OpenCV (`cv2.merge`) and numpy (the PNG row filter) for RGBA pixels, ISA-L's
+in parallel: a compiled kernel (`tiles.kernels.png_rgba_rows`) for RGBA rows, ISA-L's
 deflate (`isal_zlib`, ~4× zlib's speed at level 1, and it releases the GIL) for every PNG,
 zlib's checksum, numpy casts for NPY, GDAL for GeoTIFF. Masks are (rows, cols) bool, True
 where there is no data.
@@ -15,7 +15,6 @@ import zlib
 from collections.abc import Sequence
 from functools import lru_cache
 
-import cv2
 import numpy as np
 from affine import Affine
 from isal import isal_zlib
@@ -23,6 +22,7 @@ from rasterio.crs import CRS
 from rasterio.io import MemoryFile
 
 from tiles import colormaps
+from tiles.kernels import png_rgba_rows
 
 # ISA-L deflate level of tile PNGs (0–3): 1 is its fastest with the smaller output
 PNG_LEVEL = 1
@@ -36,14 +36,7 @@ def encode_png_rgba(rgb: np.ndarray, mask: np.ndarray) -> bytes:
     if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[0] not in (1, 3):
         raise ValueError(f"PNG needs uint8 (1 or 3, rows, cols), got {rgb.dtype} {rgb.shape}")
     _, rows, cols = rgb.shape
-    alpha = np.logical_not(mask).view(np.uint8) * np.uint8(255)
-    red, green, blue = (rgb[0], rgb[0], rgb[0]) if rgb.shape[0] == 1 else rgb
-    rgba = cv2.merge([np.ascontiguousarray(c) for c in (red, green, blue, alpha)])
-    rgba = cv2.bitwise_and(rgba, rgba, mask=alpha).reshape(rows, cols * 4)
-    raw = np.empty((rows, cols * 4 + 1), np.uint8)  # each row: filter type 1 (SUB), then bytes
-    raw[:, 0] = 1
-    raw[:, 1:5] = rgba[:, :4]
-    np.subtract(rgba[:, 4:], rgba[:, :-4], out=raw[:, 5:])  # modulo 256, as PNG defines it
+    raw = png_rgba_rows(rgb, np.asarray(mask, bool))
     return _png(struct.pack(">IIBBBBB", cols, rows, 8, 6, 0, 0, 0), raw)
 
 

@@ -35,6 +35,11 @@ class GridSpec:
     width: int
     height: int
 
+    def __hash__(self) -> int:
+        # a CRS object hashes its WKT, exported anew each time (~10 µs); the remembered
+        # WKT's string hash is computed once, and grids key the caches of every tile
+        return hash((crs_text(self.crs), self.transform, self.width, self.height))
+
     def __post_init__(self) -> None:
         if self.width <= 0 or self.height <= 0:
             raise InvalidInput(f"grid has zero size ({self.width}×{self.height} px)")
@@ -168,7 +173,7 @@ def _transformer(src: str, dst: str) -> Transformer:
 _WKT: dict[int, tuple[CRS, str]] = {}
 
 
-def _crs_text(crs: CRS | str) -> str:
+def crs_text(crs: CRS | str) -> str:
     """The WKT of a CRS object, remembered per object (CRS objects are immutable, and a
     scene's is exported for every batch, patch and tile: ~23 µs each time), or a string."""
     if not isinstance(crs, CRS):
@@ -189,7 +194,7 @@ def transform_xy(
 
     The one CRS conversion of the project; raises InvalidInput for an unknown CRS.
     """
-    src_s, dst_s = _crs_text(src), _crs_text(dst)
+    src_s, dst_s = crs_text(src), crs_text(dst)
     if src_s == dst_s:
         return np.asarray(x, np.float64), np.asarray(y, np.float64)
     try:

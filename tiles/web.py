@@ -21,7 +21,6 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
-import cv2
 import morecantile
 import numpy as np
 from affine import Affine
@@ -35,7 +34,8 @@ from rasterio.windows import Window
 from tiles.cache import BlockCache
 from tiles.cog import overview_factors
 from tiles.errors import InvalidInput, TilesError
-from tiles.grid import GridSpec, transform_xy
+from tiles.grid import GridSpec, crs_text, transform_xy
+from tiles.kernels import warp_nearest
 from tiles.reader import RasterReader
 
 TILE_SIZE = 256
@@ -230,7 +230,7 @@ def tms_for(name: str, grid: GridSpec) -> morecantile.TileMatrixSet:
 
 
 def _densified(
-    bounds: tuple[float, float, float, float], src: CRS, dst: CRS
+    bounds: tuple[float, float, float, float], src: CRS | str, dst: CRS | str
 ) -> tuple[np.ndarray, np.ndarray]:
     """Points along the edges of a rectangle in `src`, transformed to `dst`, finite ones only."""
     left, bottom, right, top = bounds
@@ -250,13 +250,18 @@ def _bbox(xs: np.ndarray, ys: np.ndarray) -> tuple[float, float, float, float] |
     return float(xs.min()), float(ys.min()), float(xs.max()), float(ys.max())
 
 
-@lru_cache(maxsize=256)
 def scene_footprint(grid: GridSpec, crs: CRS) -> tuple[float, float, float, float]:
     """Bounds (left, bottom, right, top) of the scene in `crs` (densified edges)."""
-    box = _bbox(*_densified(grid.bounds, grid.crs, crs))
+    box = _footprint(grid, crs_text(crs))
     if box is None:
         raise InvalidInput(f"the scene cannot be expressed in {crs.to_string()}")
     return box
+
+
+@lru_cache(maxsize=256)
+def _footprint(grid: GridSpec, crs: str) -> tuple[float, float, float, float] | None:
+    # keyed by the CRS's remembered WKT: a CRS object's own hash exports it anew each time
+    return _bbox(*_densified(grid.bounds, grid.crs, crs))
 
 
 def scene_bounds_wgs84(grid: GridSpec) -> tuple[float, float, float, float]:
@@ -403,7 +408,8 @@ def render_tile(
     )
     if clip[0] >= clip[2] or clip[1] >= clip[3]:
         return _masked_tile(source, bounds, crs, tile_size)
-    same_crs = crs == grid.crs
+    # the remembered WKTs: CRS objects compare through GDAL each time
+    same_crs = crs_text(crs) == crs_text(grid.crs)
     footprint = clip if same_crs else _bbox(*_densified(clip, crs, grid.crs))
     if footprint is None:
         return _masked_tile(source, bounds, crs, tile_size)
@@ -473,20 +479,6 @@ def _warp(
     return data, mask
 
 
-@lru_cache(maxsize=8)
-def _control_weights(size: int, control: int) -> np.ndarray:
-    """(size, control) linear interpolation weights from `control` evenly spaced pixel
-    centres (the first and the last pixel's included) to every pixel of a `size`-px side."""
-    pos = np.arange(size) * (control - 1) / (size - 1)
-    k0 = np.minimum(np.floor(pos).astype(int), control - 2)
-    w = pos - k0
-    weights = np.zeros((size, control))
-    weights[np.arange(size), k0] = 1 - w
-    weights[np.arange(size), k0 + 1] = w
-    weights.flags.writeable = False
-    return weights
-
-
 def _remap_nearest(
     values: np.ma.MaskedArray,
     src_transform: Affine,
@@ -497,32 +489,18 @@ def _remap_nearest(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Nearest-neighbour `_warp` without GDAL: the exact CRS transform is evaluated on a
     CONTROL × CONTROL grid of tile pixel centres and interpolated linearly in between (as
-    GDAL's approximate transformer does; far below a pixel of error over a tile), then
-    `cv2.remap` gathers the source pixels with the GIL released (GDAL's warper holds it for
-    ~3 ms of set-up per call)."""
+    GDAL's approximate transformer does; far below a pixel of error over a tile), and one
+    compiled call (`tiles.kernels.warp_nearest`, GIL released) interpolates the positions and
+    gathers the source pixels (GDAL's warper holds the GIL for ~3 ms of set-up per call)."""
     left, bottom, right, top = bounds
     centres = np.linspace(0.5, size - 0.5, CONTROL) / size
     gx, gy = np.meshgrid(left + centres * (right - left), top - centres * (top - bottom))
     sx, sy = transform_xy(gx.ravel(), gy.ravel(), crs, src_crs)
-    # source pixel (r, c) covers [c, c + 1); remap's nearest rounds, so sample at col − 0.5
-    cols = ((sx - src_transform.c) / src_transform.a - 0.5).reshape(CONTROL, CONTROL)
-    rows = ((sy - src_transform.f) / src_transform.e - 0.5).reshape(CONTROL, CONTROL)
-    bad = ~(np.isfinite(cols) & np.isfinite(rows))
-    cols[bad] = rows[bad] = -1e6
-    weights = _control_weights(size, CONTROL)
-    map_x = (weights @ cols @ weights.T).astype(np.float32)
-    map_y = (weights @ rows @ weights.T).astype(np.float32)
-
-    def gather(band: np.ndarray) -> np.ndarray:
-        return cv2.remap(
-            band, map_x, map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0
-        )
-
-    mask = gather((~np.ma.getmaskarray(values).any(axis=0)).astype(np.uint8)) == 0
+    # fractional pixel positions (pixel k covers [k, k + 1)); NaN where the CRS fails
+    cols = ((sx - src_transform.c) / src_transform.a).reshape(CONTROL, CONTROL)
+    rows = ((sy - src_transform.f) / src_transform.e).reshape(CONTROL, CONTROL)
     raw = np.ma.getdata(values).astype(_tile_dtype(values.dtype), copy=False)
-    data = np.stack([gather(np.ascontiguousarray(band)) for band in raw])
-    np.copyto(data, 0, where=mask)  # broadcast over bands; 5× a boolean index
-    return data, mask
+    return warp_nearest(raw, np.ma.getmaskarray(values), cols, rows, size)
 
 
 def tilejson(

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
+import anyio.to_thread
 from fastapi import APIRouter, Depends, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import Response
@@ -33,8 +34,9 @@ TilesDep = Annotated[TileService, Depends(_tiles)]
 
 
 async def _answer(request: Request, tiles: TileService, req: TileRequest) -> Response:
-    """304s and tiles already encoded are answered on the event loop; a store query or a
-    render goes to a worker thread."""
+    """304s and tiles already encoded are answered on the event loop; a store query goes to
+    a worker thread, a render too, at most `tile_render_threads` at once (the others wait on
+    the event loop, not in a thread)."""
     found = tiles.lookup(req, query=False)
     if found is None:
         found = await run_in_threadpool(tiles.lookup, req)
@@ -44,7 +46,9 @@ async def _answer(request: Request, tiles: TileService, req: TileRequest) -> Res
         return Response(status_code=304, headers=headers)
     body = tiles.cached_bytes(etag)
     if body is None:
-        body = await run_in_threadpool(tiles.tile_bytes, req, etag, record)
+        body = await anyio.to_thread.run_sync(
+            tiles.tile_bytes, req, etag, record, limiter=request.app.state.render_limiter
+        )
     return Response(body, media_type=FORMATS[req.fmt], headers=headers)
 
 

@@ -46,20 +46,13 @@ class TileRequest:
 
 
 class TileService:
-    """Renders, encodes and caches tiles; thread-safe.
+    """Renders, encodes and caches tiles; thread-safe. Callers bound how many tiles render
+    at once (rendering holds the GIL for part of its time: more renders at once than cores
+    only contend for it)."""
 
-    At most `render_threads` tiles render at once, whatever the number of request threads:
-    rendering holds the GIL for much of its time, and more renders at once only contend for
-    it (measured on 2 cores: cost tiles at z18 196/s with 2 at once, 133/s with 4, 108/s
-    with 8; the cost per tile grew from 7.0 to 11.7 ms of CPU).
-    """
-
-    def __init__(
-        self, service: MissionService, cache_bytes: int = 64 << 20, render_threads: int = 2
-    ) -> None:
+    def __init__(self, service: MissionService, cache_bytes: int = 64 << 20) -> None:
         self.service = service
         self.encoded = BlockCache(cache_bytes)
-        self._render_slots = threading.BoundedSemaphore(max(1, render_threads))
         self._sources: dict[tuple, CogSource] = {}
         self._lock = threading.Lock()
 
@@ -182,7 +175,6 @@ class TileService:
         """The encoded tile of `lookup`'s ETag, from the encoded-tile cache when it is there."""
 
         def make() -> np.ndarray:
-            with self._render_slots:
-                return np.frombuffer(self.encode(req, self.render(req, record)), np.uint8)
+            return np.frombuffer(self.encode(req, self.render(req, record)), np.uint8)
 
         return self.encoded.get(etag, make).tobytes()
