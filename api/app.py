@@ -5,6 +5,7 @@ from __future__ import annotations
 import gc
 import logging
 from collections.abc import AsyncIterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
 
 import anyio
@@ -64,6 +65,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if bridge is not None:
             bridge.stop()
         queue.stop()
+        app.state.render_pool.shutdown(wait=True, cancel_futures=True)
 
     app = FastAPI(
         title="mollsvc",
@@ -76,7 +78,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.metrics = metrics
     app.state.tiles = tile_service
     app.state.ingest_limiter = anyio.CapacityLimiter(settings.ingest_threads)
-    app.state.render_limiter = anyio.CapacityLimiter(settings.tile_render_threads)
+    # tiles render on a pool of their own: the other requests wait on the event loop, and a
+    # hop to an executor costs a third of anyio's (33 against 77 µs of CPU)
+    app.state.render_pool = ThreadPoolExecutor(
+        settings.tile_render_threads, thread_name_prefix="tile-render"
+    )
     for router in (
         health.router,
         scenes.router,

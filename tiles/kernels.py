@@ -44,16 +44,18 @@ def warp_nearest(
         k = min(int(pos), c - 2)
         k_of[i] = k
         w_of[i] = pos - k
+    # bilinear is separable: first along the rows of control points, then along the tile row
+    row_c = np.empty(c, np.float64)
+    row_r = np.empty(c, np.float64)
     for i in range(size):
         ki, wi = k_of[i], w_of[i]
+        for k in range(c):
+            row_c[k] = cols[ki, k] * (1 - wi) + cols[ki + 1, k] * wi
+            row_r[k] = rows[ki, k] * (1 - wi) + rows[ki + 1, k] * wi
         for j in range(size):
             kj, wj = k_of[j], w_of[j]
-            top_c = cols[ki, kj] * (1 - wj) + cols[ki, kj + 1] * wj
-            bottom_c = cols[ki + 1, kj] * (1 - wj) + cols[ki + 1, kj + 1] * wj
-            top_r = rows[ki, kj] * (1 - wj) + rows[ki, kj + 1] * wj
-            bottom_r = rows[ki + 1, kj] * (1 - wj) + rows[ki + 1, kj + 1] * wj
-            x = top_c * (1 - wi) + bottom_c * wi
-            y = top_r * (1 - wi) + bottom_r * wi
+            x = row_c[kj] * (1 - wj) + row_c[kj + 1] * wj
+            y = row_r[kj] * (1 - wj) + row_r[kj + 1] * wj
             # NaN positions fail both comparisons and stay masked
             if not (x >= 0 and x < width and y >= 0 and y < height):
                 continue

@@ -7,9 +7,9 @@ outside the tile matrix set are 404 with Cache-Control: no-store.
 
 from __future__ import annotations
 
+import asyncio
 from typing import Annotated
 
-import anyio.to_thread
 from fastapi import APIRouter, Depends, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import Response
@@ -35,8 +35,8 @@ TilesDep = Annotated[TileService, Depends(_tiles)]
 
 async def _answer(request: Request, tiles: TileService, req: TileRequest) -> Response:
     """304s and tiles already encoded are answered on the event loop; a store query goes to
-    a worker thread, a render too, at most `tile_render_threads` at once (the others wait on
-    the event loop, not in a thread)."""
+    a worker thread, a render to the render pool (`tile_render_threads` threads; the others
+    wait on the event loop, not in a thread)."""
     found = tiles.lookup(req, query=False)
     if found is None:
         found = await run_in_threadpool(tiles.lookup, req)
@@ -46,9 +46,9 @@ async def _answer(request: Request, tiles: TileService, req: TileRequest) -> Res
         return Response(status_code=304, headers=headers)
     body = tiles.cached_bytes(etag)
     if body is None:
-        body = await anyio.to_thread.run_sync(
-            tiles.tile_bytes, req, etag, record, limiter=request.app.state.render_limiter
-        )
+        loop = asyncio.get_running_loop()
+        pool = request.app.state.render_pool
+        body = await loop.run_in_executor(pool, tiles.tile_bytes, req, etag, record)
     return Response(body, media_type=FORMATS[req.fmt], headers=headers)
 
 
