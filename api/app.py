@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gc
 import logging
+import time
 from collections.abc import AsyncIterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
@@ -20,7 +21,7 @@ from api.routes import analysis, health, jobs, missions, scenes, tiles, viewer
 from api.routes.missions import SamplesIn
 from api.settings import Settings
 from mollsvc.service.missions import MissionService
-from mollsvc.service.scenes import register_sample_scene
+from mollsvc.service.scenes import register_sample_scene, warm_feature_blocks
 from mollsvc.service.tiles import TileService
 from tiles.colormaps import UnknownColormap
 from tiles.kernels import load_kernels
@@ -48,6 +49,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         anyio.to_thread.current_default_thread_limiter().total_tokens = settings.request_threads
         load_kernels()
+        started = time.perf_counter()
+        warmed = warm_feature_blocks(service.scenes, settings.warm_mb * 1024 * 1024)
+        if warmed:
+            log.info(
+                "feature blocks of %s read into the cache in %.2f s",
+                ", ".join(warmed),
+                time.perf_counter() - started,
+            )
         # the objects made so far (modules, settings, caches' keys…) live as long as the
         # process: frozen, a full collection no longer walks them, which held the GIL, and
         # so every request, for 130–290 ms a time under the vehicle load

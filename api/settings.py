@@ -35,9 +35,13 @@ class Settings(WorkerSettings):
     max_patch_radius_m: float = 250.0
     max_json_patch_radius_m: float = 40.0
     tile_cache_mb: int = 64
-    # tiles rendered at once (the rest wait): more than the cores only contend for the GIL
+    # threads of the tile render pool (other renders wait): more than the cores only contend
+    # for the GIL
     tile_render_threads: int = 2
     register_sample: bool = True
+    # feature blocks read into the paging cache at start-up, newest scenes first (MiB; the
+    # scenes whose blocks fit in all): vehicles' first patches then decode nothing
+    warm_mb: int = 128
     # the server runs requests in parallel threads; multi-threaded BLAS on the small
     # per-tile products only contends with them (measured 4x slower per tile)
     blas_threads: int = 1

@@ -18,8 +18,8 @@ Vehicles start staggered over one tick. Nothing new is sent after --duration sec
 Server RSS (VmRSS) is read every RSS_EVERY_S; the block and tile cache bytes from /metrics
 at start and end, to tell cache fill from other growth; memory counts as flat when it grows
 by at most FLAT_MIB after the first WARMUP_S (the cache fill included). Latencies are
-client-side, send to last byte. References: the targets (patch p99 ≤ 100 ms, the 50 batches/s offered, every
-sample sent received) and the tick period (200 ms) for a post.
+client-side, send to last byte. References: the targets (patch p99 ≤ 100 ms, the 50
+batches/s offered, every sample sent received) and the tick period (200 ms) for a post.
 
 Run: .venv/bin/python benchmarks/bench_vehicle_loop.py [--duration 120] [--profile FILE]
 (--profile writes py-spy raw stacks of the server during the loop).

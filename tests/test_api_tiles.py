@@ -545,3 +545,22 @@ def test_binary_endpoints_declare_their_media_types(client) -> None:
         )
     }
     assert all("application/json" not in types for types in declared.values()), declared
+
+
+@pytest.mark.parametrize("warm_mb", [128, 0])
+def test_start_up_reads_the_feature_blocks_within_the_warm_budget(app, mission, warm_mb):
+    fresh = make_app(app.state.settings.data_dir, warm_mb=warm_mb)
+    cache = fresh.state.service.scenes.cache
+    assert cache.stats().entries == 0
+    with TestClient(fresh) as client:
+        scene = fresh.state.service.scenes.open(SCENE)
+        reader = scene.reader(f"features-{scene.manifest['default_feature_set']}")
+        blocks = -(-reader.height // reader.block_rows) * -(-reader.width // reader.block_cols)
+        before = cache.stats()
+        assert before.entries == (blocks if warm_mb else 0)
+        left, bottom, right, top = scene.grid.bounds
+        at = {"x": (left + right) / 2, "y": (bottom + top) / 2, "radius": 75}
+        r = client.get(f"/missions/{mission}/prior", params=at)
+        assert r.status_code == 200, r.text
+        # a patch on warm blocks decodes nothing
+        assert (cache.stats().misses == before.misses) == bool(warm_mb)

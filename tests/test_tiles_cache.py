@@ -168,6 +168,29 @@ def test_hit_and_miss_counts_of_scripted_reads(tiled):
     assert stats.hit_rate == pytest.approx(5 / 9)
 
 
+def test_preload_reads_every_block_once_and_reads_then_hit(tiled):
+    path, whole = tiled
+    cache = BlockCache(1 << 26)
+    reader = RasterReader(path, cache)
+    reader.preload()
+    rows, cols = -(-whole.shape[1] // BLOCK), -(-whole.shape[2] // BLOCK)
+    stats = cache.stats()
+    assert (stats.misses, stats.hits, stats.entries) == (rows * cols, 0, rows * cols)
+    blocks = [(r, c) for r in range(rows) for c in range(cols)]
+    assert stats.bytes == sum(held_bytes(whole, r, c) for r, c in blocks)
+    # the estimate counts one mask band per block: exact where every block shares its mask
+    assert reader.decoded_bytes() == whole.shape[1] * whole.shape[2] * (BANDS + 1)
+    assert reader.decoded_bytes() <= stats.bytes
+    assert_read_equals(
+        reader.read(Window(0, 0, *whole.shape[:0:-1])),
+        whole,
+        Window(0, 0, whole.shape[2], whole.shape[1]),
+    )
+    assert (cache.stats().misses, cache.stats().hits) == (rows * cols, rows * cols)
+    reader.preload()  # blocks held stay: nothing read again
+    assert cache.stats().misses == rows * cols
+
+
 def test_budget_of_two_blocks_evicts_one_when_a_third_block_is_read(tiled):
     path, whole = tiled
     cache = BlockCache(sum(held_bytes(whole, 0, c) for c in (0, 1, 2)) - 1)

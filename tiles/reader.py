@@ -83,6 +83,9 @@ class RasterReader:
             return self._open()
 
     def _load_block(self, block_row: int, block_col: int) -> np.ma.MaskedArray:
+        import threading as _t
+
+        _l = _t.current_thread()
         window = Window(
             block_col * self.block_cols,
             block_row * self.block_rows,
@@ -106,6 +109,17 @@ class RasterReader:
             (self.path, self.overview_level, block_row, block_col),
             lambda: self._load_block(block_row, block_col),
         )
+
+    def decoded_bytes(self) -> int:
+        """Bytes the cache would hold for every block of this level (values and a shared
+        mask band; a block with masks differing by band holds more)."""
+        return self.width * self.height * (self.count * self.dtype.itemsize + 1)
+
+    def preload(self) -> None:
+        """Read every block of this level into the cache (blocks it holds stay)."""
+        for br in range(-(-self.height // self.block_rows)):
+            for bc in range(-(-self.width // self.block_cols)):
+                self.block(br, bc)
 
     def read(self, window: Window, bands: list[int] | None = None) -> np.ma.MaskedArray:
         """Pixels of `window` (integer offsets and sizes, may extend outside the raster).

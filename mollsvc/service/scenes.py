@@ -178,3 +178,24 @@ def register_sample_scene(store: SceneStore, progress: Progress = _no_progress) 
             progress=progress,
         )
     return sample.name
+
+
+def warm_feature_blocks(store: SceneStore, max_bytes: int) -> list[str]:
+    """Read the default feature stack (full resolution) of scenes into the paging cache,
+    newest scenes first, each whose blocks still fit `max_bytes` in all; returns their names.
+
+    A vehicle's first batches and patches then decode nothing: on the sample scene the first
+    patches of ten vehicles starting at once took 50–190 ms in the server, 9–30 ms warm."""
+    scenes = [store.open(name) for name in store.names()]
+    scenes.sort(key=lambda scene: str(scene.manifest.get("created", "")), reverse=True)
+    warmed, left = [], max_bytes
+    for scene in scenes:
+        fs_id = scene.manifest.get("default_feature_set")
+        if not fs_id:
+            continue
+        reader = scene.reader(feature_layer_name(fs_id))
+        if reader.decoded_bytes() <= left:
+            reader.preload()
+            left -= reader.decoded_bytes()
+            warmed.append(scene.name)
+    return warmed
