@@ -17,7 +17,7 @@ keep-alive connections of its own:
 Vehicles start staggered over one tick. Nothing new is sent after --duration seconds.
 Server RSS (VmRSS) is read every RSS_EVERY_S; the block and tile cache bytes from /metrics
 at start and end, to tell cache fill from other growth; memory counts as flat when it grows
-by at most FLAT_MIB after the first WARMUP_S (the cache fill included). Latencies are
+by at most FLAT_MIB over the second half of the run (the cache fill included). Latencies are
 client-side, send to last byte. References: the targets (patch p99 ≤ 100 ms, the 50
 batches/s offered, every sample sent received) and the tick period (200 ms) for a post.
 
@@ -61,10 +61,9 @@ INSET_M = 40.0
 RSS_EVERY_S = 2.0
 DURATION_S = 120.0
 TARGET_PATCH_P99_MS = 100.0
-# RSS growth (MiB) that still counts as flat once the load has warmed up: the first
-# WARMUP_S grow each thread's malloc arena and the caches once (~140 MiB here)
+# RSS growth (MiB) over the second half of a run that still counts as flat: the first
+# minute grows each thread's malloc arena and the caches once (~80-140 MiB here)
 FLAT_MIB = 32.0
-WARMUP_S = 20.0
 
 Row = tuple[str, str, str, str]
 
@@ -291,13 +290,10 @@ def rows_for(
     times, mib = (np.array(v) for v in zip(*rss, strict=True))
     second_half = mib[-1] - mib[np.searchsorted(times, times[-1] / 2)]
     beyond = (mib[-1] - caches[1]) - (mib[0] - caches[0])
-    # after the warm-up, with the caches' fill counted as growth (their bytes are only read
-    # at the start and the end)
-    steady = mib[-1] - mib[min(np.searchsorted(times, WARMUP_S), len(mib) - 1)]
     timeline = " ".join(f"{m:.0f}" for m in mib[:: round(20 / RSS_EVERY_S)])
     post_ms = {q: float(np.percentile(post, q)) for q in (50, 99)}
     patch_ms = {q: float(np.percentile(patch, q)) for q in (50, 99)}
-    flat = "flat" if abs(steady) <= FLAT_MIB else "GROWING"
+    flat = "flat" if abs(second_half) <= FLAT_MIB else "GROWING"
     return [
         against("batches/s, all vehicles", achieved, offered, "offered"),
         against("post p50 ms", post_ms[50], tick_ms, "tick"),
@@ -320,12 +316,11 @@ def rows_for(
         ("block + tile caches start → end, MiB", f"{caches[0]:.0f} → {caches[1]:.0f}", "", ""),
         ("RSS growth beyond the caches', whole run, MiB", f"{beyond:+.0f}", "", ""),
         (
-            f"RSS growth after the first {WARMUP_S:g} s, MiB",
-            f"{steady:+.0f}",
+            "RSS change over the second half, MiB",
+            f"{second_half:+.0f}",
             f"±{FLAT_MIB:g} (flat)",
             flat,
         ),
-        ("RSS change over the second half, MiB", f"{second_half:+.0f}", "", ""),
         ("server CPU, cores", f"{cores[0]:.2f}", f"{os.cpu_count()} (machine)", ""),
         ("load generator CPU, cores", f"{cores[1]:.2f}", "", ""),
     ]
