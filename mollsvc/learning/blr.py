@@ -21,13 +21,12 @@ import scipy.optimize
 from numpy.typing import ArrayLike, NDArray
 
 from mollsvc.learning.evidence import EvidenceProfile, log_evidence, prior_precision
+from mollsvc.learning.kernels import predict_stored_cells
 
 Array = NDArray[np.float64]
 
 DEFAULT_CHUNK_ROWS = 65536
 """Rows per block in `predict`: keeps temporaries at ~k·0.5 MB while BLAS stays efficient."""
-STORED_CHUNK = 8192
-"""Cells per block in `predict_stored`: the block's float32 copy and products stay in cache."""
 
 
 def _two_sum(a: Array, b: Array) -> tuple[Array, Array]:
@@ -260,8 +259,9 @@ class Posterior:
         scale and offset (k,) per band.
 
         The decode is folded into the weights, W' = diag(scale)·W and w₀ = offsetᵀ·W, so the
-        features are neither rescaled nor transposed: each block of STORED_CHUNK cells is one
-        float32 GEMM W'ᵀ @ stored. Returns μ (...) and, if return_std, σ_p (...), float32.
+        features are neither rescaled nor transposed; one compiled call
+        (`mollsvc.learning.kernels.predict_stored_cells`, GIL released) computes W'ᵀ @ stored
+        in float32 and the norms. Returns μ (...) and, if return_std, σ_p (...), float32.
         """
         stored = np.asarray(stored)
         k = self.mean.shape[0]
@@ -274,21 +274,11 @@ class Posterior:
         W = self._weights if return_std else self.mean[:, None]
         Wt = np.ascontiguousarray((W * scale[:, None]).T, np.float32)
         bias = (offset @ W).astype(np.float32)[:, None]
-        var_l = np.float32(float(sigma_l) ** 2)
         N = flat.shape[1]
         mean = np.empty(N, np.float32)
-        std = np.empty(N, np.float32) if return_std else None
-        for start in range(0, N, STORED_CHUNK):
-            stop = min(start + STORED_CHUNK, N)
-            r = Wt @ flat[:, start:stop].astype(np.float32)
-            r += bias
-            mean[start:stop] = r[-1]
-            if std is not None:
-                z = r[:k]
-                var = np.einsum("ij,ij->j", z, z)
-                var += var_l
-                np.sqrt(var, out=std[start:stop])
-        if std is None:
+        std = np.empty(N if return_std else 0, np.float32)
+        predict_stored_cells(flat, Wt, bias.reshape(-1), float(sigma_l) ** 2, mean, std)
+        if not return_std:
             return mean.reshape(lead)
         return mean.reshape(lead), std.reshape(lead)
 
