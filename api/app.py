@@ -74,7 +74,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if bridge is not None:
             bridge.stop()
         queue.stop()
-        app.state.render_pool.shutdown(wait=True, cancel_futures=True)
 
     app = FastAPI(
         title="mollsvc",
@@ -88,7 +87,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.tiles = tile_service
     app.state.ingest_limiter = anyio.CapacityLimiter(settings.ingest_threads)
     # tiles render on a pool of their own: the other requests wait on the event loop, and a
-    # hop to an executor costs a third of anyio's (33 against 77 µs of CPU)
+    # hop to an executor costs a third of anyio's (33 against 77 µs of CPU); made with the
+    # app (routes need it without a lifespan too), its idle threads end with the process
     app.state.render_pool = ThreadPoolExecutor(
         settings.tile_render_threads, thread_name_prefix="tile-render"
     )

@@ -5,6 +5,7 @@ fuzzed by schemathesis."""
 from __future__ import annotations
 
 import io
+import shutil
 from pathlib import Path
 
 import cv2
@@ -22,8 +23,10 @@ from rasterio.io import MemoryFile
 from rasterio.windows import Window
 from schemathesis.core.failures import FailureGroup
 
+from mollsvc.service.scenes import warm_feature_blocks
 from tests.api_helpers import make_app, push_batches
 from tests.live_server import LiveServer
+from tiles.store import SceneStore
 from tiles.web import WEB_MERCATOR, tile_limits, zoom_range
 
 SCENE = "dubai-sample"
@@ -564,3 +567,16 @@ def test_start_up_reads_the_feature_blocks_within_the_warm_budget(app, mission, 
         assert r.status_code == 200, r.text
         # a patch on warm blocks decodes nothing
         assert (cache.stats().misses == before.misses) == bool(warm_mb)
+
+
+def test_a_scene_whose_features_cannot_be_read_stays_cold_and_start_up_goes_on(app, tmp_path):
+    source = Path(app.state.settings.data_dir) / "scenes" / SCENE
+    shutil.copytree(source, tmp_path / "scenes" / SCENE)
+    store = SceneStore(tmp_path)
+    scene = store.open(SCENE)
+    features = scene.path(f"features-{scene.manifest['default_feature_set']}")
+    assert warm_feature_blocks(store, 1 << 30) == [SCENE]
+    features.write_bytes(features.read_bytes()[:5000])  # truncated: header only
+    fresh = SceneStore(tmp_path)
+    assert warm_feature_blocks(fresh, 1 << 30) == []
+    assert fresh.cache.stats().entries == 0

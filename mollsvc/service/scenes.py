@@ -7,6 +7,7 @@ applied to another (`ingest(..., featureset=…)`), giving features in the same 
 from __future__ import annotations
 
 import json
+import logging
 import re
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -21,9 +22,11 @@ from mollsvc.service.features import (
     feature_layer_name,
     fit_and_compute_features,
 )
-from tiles.errors import InvalidInput
+from tiles.errors import InvalidInput, TilesError
 from tiles.ingest import AssignedGeoref, InputRaster, ingest_scene
 from tiles.store import Scene, SceneStore, write_json_atomic
+
+log = logging.getLogger(__name__)
 
 Progress = Callable[[float, str], None]
 FEATURESET_ID = re.compile(r"^fs-[0-9a-f]{12}$")
@@ -193,9 +196,14 @@ def warm_feature_blocks(store: SceneStore, max_bytes: int) -> list[str]:
         fs_id = scene.manifest.get("default_feature_set")
         if not fs_id:
             continue
-        reader = scene.reader(feature_layer_name(fs_id))
-        if reader.decoded_bytes() <= left:
+        try:
+            reader = scene.reader(feature_layer_name(fs_id))
+            if reader.decoded_bytes() > left:
+                continue
             reader.preload()
-            left -= reader.decoded_bytes()
-            warmed.append(scene.name)
+        except (OSError, TilesError) as exc:  # a scene that cannot be read stays cold
+            log.warning("scene %s: feature blocks not read into the cache: %s", scene.name, exc)
+            continue
+        left -= reader.decoded_bytes()
+        warmed.append(scene.name)
     return warmed
