@@ -382,10 +382,11 @@ def render_tile(
     """Tile z/x/y of `tms` rendered at `tile_size` px from a scene on `grid`.
 
     Reads the overview level matching the tile's resolution, only around the tile, and
-    warps it into the tile with GDAL. Bilinear weights are renormalised over valid source
-    pixels; a tile pixel has data where at least half of its resampling weight does (for
-    nearest: where its source pixel does). Raises TileOutsideTMS for z/x/y outside the
-    TMS; a tile inside the TMS that misses the scene comes back all masked.
+    warps it into the tile (nearest: `tiles.kernels.warp_nearest`; other methods: GDAL).
+    Bilinear weights are renormalised over valid source pixels; a tile pixel has data where
+    at least half of its resampling weight does (for nearest: where its source pixel does).
+    Raises TileOutsideTMS for z/x/y outside the TMS; a tile inside the TMS that misses the
+    scene comes back all masked.
     """
     try:
         method = RESAMPLING[resampling]
