@@ -83,9 +83,6 @@ class RasterReader:
             return self._open()
 
     def _load_block(self, block_row: int, block_col: int) -> np.ma.MaskedArray:
-        import threading as _t
-
-        _l = _t.current_thread()
         window = Window(
             block_col * self.block_cols,
             block_row * self.block_rows,
