@@ -122,11 +122,17 @@ ledger is order-independent), in a tenth of the transactions."""
 
 
 def _drive_moll(
-    args, service: MissionService, name: str, world, every_s: float = 1e9, learner=None
+    args,
+    service: MissionService,
+    name: str,
+    world,
+    every_s: float = 1e9,
+    learner=None,
+    references=None,
 ):
     """One MOLL mission (the service's default learner, or `learner`) driving seeded
     courses one after another for --minutes: its learning curve (scored every `every_s` of
-    driving) and id."""
+    driving, with `references` — name → ln cost map — on the same cells) and id."""
     from mollsvc.cli import UsageError
     from mollsvc.sim.learning_curve import moll_curve
 
@@ -143,6 +149,7 @@ def _drive_moll(
         max_time_s=args.minutes * 60,
         params=EXPERIMENT_DRIVE,
         hyper=Hyperparameters(learner=learner) if learner else None,
+        references=references,
     )
 
 
@@ -224,46 +231,39 @@ def _cmd_learning_curve(args: argparse.Namespace) -> int:
         )
         train_features = lc.scene_features(service, train_name, fs_id)
         training.append(lc.labelled_sample(train_features, train_world, 20_000, rng))
-    everywhere = np.ones(world.grid.shape, bool)
-    report["oracle_mae"] = lc.mae(
-        lc.oracle_log_cost(features, truth, float(np.mean(hyper.alpha)), noise_var),
-        truth,
-        everywhere,
-    )
-    report["oracle_learner_mae"] = None
+    alpha = float(np.mean(hyper.alpha))
+    maps = {"oracle": lc.oracle_log_cost(features, truth, alpha, noise_var)}
     if args.learner != "seed":  # the same batch fit in the learner's own feature map
         fmap = FeatureMap(tuple(featureset.names), learner=args.learner)
-        fitted = lc.oracle_log_cost(
-            features, truth, float(np.mean(hyper.alpha)), noise_var, fmap=fmap
-        )
-        report["oracle_learner_mae"] = lc.mae(fitted, truth, everywhere)
-    report["constant_mae"] = lc.mae(np.full_like(truth, np.median(truth)), truth, everywhere)
-    report["hand_trained_mae"] = None
+        maps["oracle_learner"] = lc.oracle_log_cost(features, truth, alpha, noise_var, fmap=fmap)
+    maps["constant"] = np.full_like(truth, np.median(truth))
     if training:
-        predicted = lc.hand_trained_log_cost(training, features, table, args.seed)
-        report["hand_trained_mae"] = lc.mae(predicted, truth, everywhere)
+        maps["hand_trained"] = lc.hand_trained_log_cost(training, features, table, args.seed)
         report["hand_trained_scenes"] = [img for img, _ in args.train]
-    curve, mission = _drive_moll(args, service, name, world, args.every, args.learner)
+    everywhere = np.ones(world.grid.shape, bool)
+    for key in ("oracle", "oracle_learner", "constant", "hand_trained"):  # levels: every cell
+        report[f"{key}_mae"] = lc.mae(maps[key], truth, everywhere) if key in maps else None
+    curve, mission = _drive_moll(args, service, name, world, args.every, args.learner, maps)
     report.update(
         learner=args.learner,
         mission=mission,
         times_s=curve.times_s,
         moll_mae=curve.moll_mae,
         unsensed_cells=curve.unsensed_cells,
+        unsensed_mae=curve.reference_mae,
     )
     seed_curve = None
     if args.learner != "seed":
         seed_curve, report["seed_mission"] = _drive_moll(
-            args, service, name, world, args.every, "seed"
+            args, service, name, world, args.every, "seed", maps
         )
         report["moll_seed_mae"] = seed_curve.moll_mae
-    if report["hand_trained_mae"] is not None:
-        report["moll_below_hand_trained_after_s"] = lc.first_time_below(
-            curve, report["hand_trained_mae"]
-        )
+        report["seed_unsensed_mae"] = seed_curve.reference_mae
+    if "hand_trained" in maps:
+        report["moll_below_hand_trained_after_s"] = lc.first_time_below(curve, "hand_trained")
         if seed_curve is not None:
             report["moll_seed_below_hand_trained_after_s"] = lc.first_time_below(
-                seed_curve, report["hand_trained_mae"]
+                seed_curve, "hand_trained"
             )
     out = _out(args)
     (out / f"{name}-learning-curve.json").write_text(json.dumps(report, indent=1))
@@ -273,21 +273,24 @@ def _cmd_learning_curve(args: argparse.Namespace) -> int:
         print()
         return 0
     print(f"learning curve on {name} ({args.minutes:g} min of driving, MAE of ln cost)")
-    oracle = f"  oracle batch fit {report['oracle_mae']:.3f} (linear)"
+    oracle = f"  on every cell: oracle batch fit {report['oracle_mae']:.3f} (linear)"
     if report["oracle_learner_mae"] is not None:
         oracle += f", {report['oracle_learner_mae']:.3f} ({args.learner})"
     print(f"{oracle}; constant map {report['constant_mae']:.3f}")
-    if report["hand_trained_mae"] is not None:
+    hand = curve.reference_mae.get("hand_trained")
+    if hand is not None:
         print(f"  hand-trained MLP ({len(training)} other scenes) {report['hand_trained_mae']:.3f}")
         below = report["moll_below_hand_trained_after_s"]
         print(
-            "  MOLL below the hand-trained map after "
+            "  MOLL below the hand-trained map (on the same unsensed cells) after "
             + (f"{below / 60:.1f} min" if below is not None else "— (not within the run)")
         )
+    print("  on the cells not sensed yet:")
     seed_mae = report.get("moll_seed_mae", [None] * len(curve.times_s))
-    for t, m, m0 in zip(curve.times_s, curve.moll_mae, seed_mae, strict=True):
+    for i, (t, m, m0) in enumerate(zip(curve.times_s, curve.moll_mae, seed_mae, strict=True)):
         print(
             f"  {t / 60:5.1f} min  MOLL ({args.learner}) {m:.3f}"
+            + (f"   hand-trained {hand[i]:.3f}" if hand is not None else "")
             + (f"   MOLL (seed) {m0:.3f}" if m0 is not None else "")
         )
     print(f"results: {out}/{name}-learning-curve.json, .png")

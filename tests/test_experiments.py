@@ -60,6 +60,15 @@ def test_learning_curve_with_a_hand_trained_baseline_from_another_scene(
     assert 0 < report["oracle_mae"] < report["constant_mae"]
     assert 0 < report["oracle_learner_mae"] < report["constant_mae"]  # the experts' batch fit
     assert report["hand_trained_mae"] > 0
+    # every reference is also scored on MOLL's own unsensed cells at every time: at 0 s
+    # nothing is sensed yet, so that is its score on every cell
+    unsensed = report["unsensed_mae"]
+    assert set(unsensed) == {"oracle", "oracle_learner", "constant", "hand_trained"}
+    for key, values in unsensed.items():
+        assert len(values) == len(report["times_s"])
+        assert values[0] == pytest.approx(report[f"{key}_mae"])
+    assert report["unsensed_cells"][-1] < report["unsensed_cells"][0]
+    assert unsensed["hand_trained"][-1] != unsensed["hand_trained"][0]
     with Image.open(out / "dubai-sample-learning-curve.png") as image:
         assert image.format == "PNG"
     assert "MOLL" in capsys.readouterr().out

@@ -1,13 +1,15 @@
 """The learning curve: log-scale MAE of the prior map against ground truth vs driving time.
 
-Three maps of one scene, scored on the cells the vehicle has not sensed yet (and that
-have features): MOLL online (the mission's prior while the vehicle drives seeded courses
-one after another); a hand-trained baseline — a one-hidden-layer neural network
-(scikit-learn MLP) trained on labelled pixels of *other* scenes in the same feature
-space, mapping features → class → cost, as the seed's human-supervised system did; and
-the oracle batch fit — the same linear model fitted on every cell of this scene (the best
-these features allow a linear map to do), and for expanded learners the same in their
-feature map.
+Maps of one scene, all scored at every scoring time on the same cells — those the vehicle
+has not sensed yet (and that have features): MOLL online (the mission's prior while the
+vehicle drives seeded courses one after another); a hand-trained baseline — a
+one-hidden-layer neural network (scikit-learn MLP) trained on labelled pixels of *other*
+scenes in the same feature space, mapping features → class → cost, as the seed's
+human-supervised system did; the oracle batch fit — the same linear model fitted on every
+cell of this scene (the best these features allow a linear map to do), and for expanded
+learners the same in their feature map; and a constant map. The references are fixed
+maps, but the cells they are scored on shrink as the vehicle senses more, so each is a
+curve too (scored on every cell, they are levels; both are reported).
 """
 
 from __future__ import annotations
@@ -44,6 +46,8 @@ class Curve:
     times_s: list[float] = field(default_factory=list)
     moll_mae: list[float] = field(default_factory=list)
     unsensed_cells: list[int] = field(default_factory=list)
+    reference_mae: dict[str, list[float]] = field(default_factory=dict)
+    """Each reference map's MAE on the same not-yet-sensed cells as `moll_mae`."""
     sensed: NDArray[np.bool_] | None = field(default=None, repr=False)
 
 
@@ -146,9 +150,11 @@ def moll_curve(
     params: DriveParams | None = None,
     perception: Perception | None = None,
     hyper: Hyperparameters | None = None,
+    references: dict[str, NDArray] | None = None,
 ) -> tuple[Curve, str]:
     """MOLL's MAE on not-yet-sensed cells every `every_s` of driving, over the courses
-    driven one after another by one mission (learning with `hyper`) until `max_time_s`;
+    driven one after another by one mission (learning with `hyper`) until `max_time_s`,
+    with the MAE of each reference map (name → ln cost (rows, cols)) on the same cells;
     and the mission id."""
     mission = service.create_mission(scene, hyper).id
     client = InProcessClient(service, mission)
@@ -156,7 +162,8 @@ def moll_curve(
     sensed = np.zeros(world.grid.shape, bool)
     truth = to_log_cost(world.cost)
     grid = world.grid
-    curve = Curve()
+    references = references or {}
+    curve = Curve(reference_mae={name: [] for name in references})
     offset = [0.0]
 
     def score(t: float) -> None:
@@ -164,6 +171,8 @@ def moll_curve(
         curve.times_s.append(round(t, 1))
         curve.moll_mae.append(mae(p.mu.astype(np.float64), truth, ~sensed))
         curve.unsensed_cells.append(int((~sensed).sum()))
+        for name, ref in references.items():
+            curve.reference_mae[name].append(mae(ref, truth, ~sensed))
 
     score(0.0)
     next_score = [every_s]
@@ -197,15 +206,27 @@ def moll_curve(
     return curve, mission
 
 
-def first_time_below(curve: Curve, level: float) -> float | None:
-    """The first scored driving time at which MOLL's MAE is below `level`."""
-    for t, m in zip(curve.times_s, curve.moll_mae, strict=True):
-        if m < level:
+def first_time_below(curve: Curve, reference: str) -> float | None:
+    """The first scored driving time at which MOLL's MAE is below the reference map's, on
+    the same cells."""
+    for t, m, r in zip(curve.times_s, curve.moll_mae, curve.reference_mae[reference], strict=True):
+        if m < r:
             return t
     return None
 
 
+REFERENCE_STYLES = {
+    "hand_trained": ("C1", "--", "hand-trained MLP"),
+    "oracle": ("C2", ":", "oracle batch fit (linear)"),
+    "oracle_learner": ("C3", ":", "oracle batch fit ({learner})"),
+    "constant": ("0.5", "-.", "constant map"),
+}
+"""Plot colour, line style and label of each reference map."""
+
+
 def plot_curve(report: dict, path) -> None:
+    """MOLL's curves and every reference's, all on the same unsensed cells (the references
+    from `report["unsensed_mae"]`, drawn for the main learner's cells)."""
     with png_figure(path, (6.4, 4.2)) as (_fig, ax):
         minutes = np.asarray(report["times_s"]) / 60.0
         ax.plot(minutes, report["moll_mae"], "-o", ms=3, label=f"MOLL online ({report['learner']})")
@@ -213,17 +234,10 @@ def plot_curve(report: dict, path) -> None:
             ax.plot(
                 minutes, report["moll_seed_mae"], "-o", ms=3, color="C4", label="MOLL online (seed)"
             )
-        if report.get("hand_trained_mae") is not None:
-            ax.axhline(report["hand_trained_mae"], color="C1", ls="--", label="hand-trained MLP")
-        ax.axhline(report["oracle_mae"], color="C2", ls=":", label="oracle batch fit (linear)")
-        if report.get("oracle_learner_mae") is not None:
-            ax.axhline(
-                report["oracle_learner_mae"],
-                color="C3",
-                ls=":",
-                label=f"oracle batch fit ({report['learner']})",
-            )
-        ax.axhline(report["constant_mae"], color="0.5", ls="-.", lw=1, label="constant map")
+        for name, values in report["unsensed_mae"].items():
+            colour, style, label = REFERENCE_STYLES[name]
+            lw = 1 if name == "constant" else 1.5
+            ax.plot(minutes, values, color=colour, ls=style, lw=lw, label=label.format(**report))
         ax.set_xlabel("driving time (min)")
         ax.set_ylabel("log-scale MAE on unsensed cells (ln cost)")
         ax.set_title(f"learning curve — {report['scene']}", fontsize=10)
