@@ -17,6 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from mollsvc.features import FeatureParams
 from mollsvc.learning import FeatureMap
 from mollsvc.plots import png_figure
 from mollsvc.service.missions import Hyperparameters, MissionService, shift_cells
@@ -40,13 +41,17 @@ def _scene(
 ):
     """(scene name, world, RGB image) of a labelled scene given as files (default: the
     experiment's own --image/--labels; without them the bundled sample). `featureset`:
-    apply that feature set instead of fitting one."""
+    apply that feature set instead of fitting one; else the scene's features are fitted
+    with --mixture-components (a scene already there must have been)."""
     from mollsvc.cli import UsageError, _parse_crs, _parse_origin
 
     image = image if image is not None else args.image
     labels = labels if labels is not None else args.labels
+    if args.mixture_components < 1:
+        raise UsageError(f"--mixture-components must be ≥ 1, got {args.mixture_components}")
+    params = FeatureParams(mixture_components=args.mixture_components)
     if image is None:
-        name = register_sample_scene(service.scenes)
+        name = register_sample_scene(service.scenes, params=params)
         grid = service.scenes.open(name).grid
         from mollsvc.sample import sample_scene
 
@@ -67,8 +72,17 @@ def _scene(
             [InputRaster("image", Path(image))],
             assigned=assigned,
             crs=_parse_crs(args.crs) if assigned is None else None,
+            params=params,
             featureset=featureset,
         )
+    elif featureset is None:
+        fs_id = service.scenes.open(name).manifest.get("default_feature_set")
+        held = service.featuresets.load(fs_id).params.mixture_components if fs_id else None
+        if held != params.mixture_components:
+            raise UsageError(
+                f"scene {name} is there with {held} mixture components, not "
+                f"{params.mixture_components}: give another --name or --data-dir"
+            )
     grid = service.scenes.open(name).grid
     classes, names = load_classes(Path(labels), read_legend(args.legend, args.legend_key))
     if classes.shape != grid.shape:
@@ -495,6 +509,13 @@ def _scene_options(p: argparse.ArgumentParser) -> None:
     scene.add_argument("--pixel-size", type=float, help="assigned grid: pixel size (m)")
     scene.add_argument("--origin", help="assigned grid: x,y of the upper-left corner (m)")
     scene.add_argument("--crs", help="assigned grid CRS, e.g. EPSG:32640")
+    scene.add_argument(
+        "--mixture-components",
+        type=int,
+        default=FeatureParams.mixture_components,
+        help="mixture size of the scene's feature set (the bundled sample with another size "
+        "is its own scene, e.g. dubai-sample-gmm12)",
+    )
 
 
 def _course_options(p: argparse.ArgumentParser) -> None:

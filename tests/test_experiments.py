@@ -143,3 +143,20 @@ def test_the_oracle_batch_fit_in_chunks_equals_the_closed_form_ridge_solution():
     want[ok] = X @ beta
     np.testing.assert_allclose(got.ravel(), want, atol=1e-9)
     assert np.isnan(got[2, 3])
+
+
+def test_experiments_fit_the_mixture_size_asked_for(tmp_path, capsys):
+    from mollsvc.service.missions import MissionService
+
+    data = tmp_path / "data"
+    argv = ["experiment", "table1", "--data-dir", str(data), "--out", str(tmp_path / "out")]
+    short = ["--courses", "1", "--min-distance", "80", "--max-distance", "120"]
+    assert main([*argv, *short, "--mixture-components", "3", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["scene"] == "dubai-sample-gmm3"  # its own scene beside the default one
+    service = MissionService.open(data, None, 1 << 20)
+    fs_id = service.scenes.open("dubai-sample-gmm3").manifest["default_feature_set"]
+    names = service.featuresets.load(fs_id).names
+    assert [n for n in names if n.startswith("gmm_")] == ["gmm_0", "gmm_1", "gmm_2"]
+    assert main([*argv, *short, "--mixture-components", "0"]) == 2
+    assert "--mixture-components must be ≥ 1" in capsys.readouterr().err

@@ -6,10 +6,12 @@ applied to another (`ingest(..., featureset=…)`), giving features in the same 
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import re
 from collections.abc import Callable, Sequence
+from dataclasses import asdict
 from pathlib import Path
 
 from rasterio.crs import CRS
@@ -167,20 +169,41 @@ def scene_summary(store: SceneStore, name: str) -> dict:
     }
 
 
-def register_sample_scene(store: SceneStore, progress: Progress = _no_progress) -> str:
-    """Ingest the bundled sample scene into `store` unless it is there; returns its name."""
+def register_sample_scene(
+    store: SceneStore,
+    progress: Progress = _no_progress,
+    params: FeatureParams | None = None,
+) -> str:
+    """Ingest the bundled sample scene into `store` unless it is there; returns its name.
+    With feature `params` other than the defaults it is its own scene, named after them
+    (e.g. `dubai-sample-gmm12` for 12 mixture components)."""
     sample = sample_scene()
-    if not store.exists(sample.name):
+    name = sample.name
+    if params is not None and params != FeatureParams():
+        name = f"{sample.name}-{params_tag(params)}"
+    if not store.exists(name):
         ingest(
             store,
-            sample.name,
+            name,
             [InputRaster("image", sample.image)],
             assigned=AssignedGeoref(
                 CRS.from_user_input(sample.crs), sample.pixel_size_m, sample.origin
             ),
+            params=params,
             progress=progress,
         )
-    return sample.name
+    return name
+
+
+def params_tag(params: FeatureParams) -> str:
+    """A short name for feature parameters other than the defaults: `gmm<n>` when only the
+    mixture size differs, else a hash of the parameters."""
+    default = asdict(FeatureParams())
+    differ = {k: v for k, v in asdict(params).items() if v != default[k]}
+    if set(differ) == {"mixture_components"}:
+        return f"gmm{differ['mixture_components']}"
+    text = json.dumps(asdict(params), sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:8]
 
 
 def warm_feature_blocks(store: SceneStore, max_bytes: int) -> list[str]:
