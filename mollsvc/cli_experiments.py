@@ -199,12 +199,21 @@ def _cmd_table1(args: argparse.Namespace) -> int:
     def log(line: str) -> None:
         print(line, file=sys.stderr, flush=True)
 
-    params = replace(EXPERIMENT_DRIVE, objective=args.objective)
+    if args.replan_hysteresis < 0 or not args.prior_cap > 0:
+        raise UsageError("--replan-hysteresis must be ≥ 0 and --prior-cap > 0")
+    params = replace(
+        EXPERIMENT_DRIVE,
+        objective=args.objective,
+        replan_hysteresis=args.replan_hysteresis,
+        prior_cap=args.prior_cap,
+    )
     results = run_table1(world, courses, new_client, columns=columns, params=params, log=log)
     report = {
         "scene": name,
         "seed": args.seed,
         "objective": args.objective,
+        "replan_hysteresis": params.replan_hysteresis,
+        "prior_cap": params.prior_cap,
         **summary(results, courses),
     }
     out = _out(args)
@@ -542,6 +551,18 @@ def add_experiment_commands(
         choices=OBJECTIVES,
         default=DriveParams().objective,
         help="what the planner minimises: cost × distance, or the time at the speed model",
+    )
+    p.add_argument(
+        "--replan-hysteresis",
+        type=float,
+        default=DriveParams().replan_hysteresis,
+        help="a new plan replaces the path followed only if cheaper by more than this share",
+    )
+    p.add_argument(
+        "--prior-cap",
+        type=float,
+        default=DriveParams().prior_cap,
+        help="the most cost per metre a prior prediction weighs as (impassable included)",
     )
     _course_options(p)
     p.add_argument("--max-distance", type=float, default=float("inf"), help="course length ≤ (m)")

@@ -184,3 +184,37 @@ def test_the_prior_weighs_as_its_expected_weight_with_the_chance_of_a_lethal_cel
     expected = (1 - p) * passable + p * LETHAL_COST
     np.testing.assert_allclose(pmap.plan_cost()[:2, :2], expected, rtol=1e-6)
     assert pmap.plan_cost()[1, 1] > pmap.plan_cost()[1, 0]  # less sure, more likely lethal
+
+
+def test_a_prior_cap_bounds_what_a_prediction_weighs(setup):
+    _, _, world = setup
+    pmap = PlanningMap(world.grid, 1, prior_cap=1000.0)
+    mu = np.log(np.array([[48.0, 5000.0], [20000.0, 60000.0]], np.float32))
+    sigma = np.full((2, 2), 0.5, np.float32)
+    pmap.set_prior(0, 0, mu, sigma, np.ones((2, 2), bool))
+    from scipy.stats import norm
+
+    p = norm.sf(np.log(pmap.blocked_above), mu.astype(np.float64), sigma.astype(np.float64))
+    expected = (1 - p) * np.minimum(np.exp(mu.astype(np.float64)), 1000.0) + p * 1000.0
+    np.testing.assert_allclose(pmap.plan_cost()[:2, :2], expected, rtol=1e-6)
+
+
+def test_path_cost_is_the_planners_own_count_and_a_near_equal_plan_keeps_the_path(setup):
+    from mollsvc.sim.drive import _keep
+
+    _, _, world = setup
+    pmap = PlanningMap(world.grid, 2)
+    rng = np.random.default_rng(3)
+    pmap.perceived[:] = rng.uniform(16, 200, pmap.shape).astype(np.float32)
+    start, goal = (40, 40), (40, 100)
+    best = least_cost_path(pmap.plan_cost(), start, goal, resolution=pmap.resolution)
+    assert pmap.path_cost(best.cells) == pytest.approx(best.cost, rel=1e-9)
+    # a path followed now: a detour north of the best one, through cell centres
+    detour = np.array([(40 - min(c - 40, 100 - c, 6), c) for c in range(40, 101)], np.int64)
+    extra = pmap.path_cost(detour) / best.cost - 1
+    assert 0 < extra < 1
+    following = np.vstack([pmap.centre(detour[1:-1]), pmap.centre(detour[-1:])])
+    assert _keep(pmap, following, start, best.cells, False, extra * 1.01)
+    assert not _keep(pmap, following, start, best.cells, False, extra * 0.99)
+    assert not _keep(pmap, following, start, best.cells, True, 10.0)  # blocked ahead
+    assert not _keep(pmap, following, start, best.cells, False, 0.0)  # no hysteresis

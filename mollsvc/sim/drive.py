@@ -8,7 +8,10 @@ everywhere (the limit of what any prior can give).
 
 Vehicle model: speed = `mollsvc.costs.speed_mps` of the true cost of the cell it is in;
 it follows the planned path through planning-cell centres. Re-plans every `replan_s` and
-whenever its map says the next part of the path became impassable.
+whenever its map says the next part of the path became impassable. A re-plan keeps the
+path it follows unless the new one is cheaper by more than `replan_hysteresis` (a share of
+the kept path's cost on the map now): a map that changes a little every pull (a learning
+prior) then does not turn the vehicle back and forth between two near-equal routes.
 
 Interventions (counted, the run continues):
 - entering a lethal cell (true cost ≥ LETHAL_COST): the operator moves the vehicle back
@@ -64,9 +67,11 @@ class DriveParams:
     service's max range); push_every_s: how often the samples gathered since the last
     push are sent as one batch (a tick: every tick's own batch; at most prior_every_s, so
     every prior pull sees every sample sensed before it); prior_every_s / patch_radius_m:
-    the prior pulls; replan_s; planning_resolution_m: planning cell size (a whole number
-    of scene cells); default_cost: assumed where nothing is known; objective and risk_z:
-    the planner's (`PlanningMap`); goal_radius_m; stuck_s; guide_radius_m; max_time_s."""
+    the prior pulls; replan_s; replan_hysteresis: a new plan replaces the path followed
+    only if it is cheaper by more than this share of that path's cost;
+    planning_resolution_m: planning cell size (a whole number of scene cells);
+    default_cost: assumed where nothing is known; objective, risk_z, prior_cap: the
+    planner's (`PlanningMap`); goal_radius_m; stuck_s; guide_radius_m; max_time_s."""
 
     tick_hz: float = 5.0
     push_range_m: float = 12.0
@@ -74,10 +79,12 @@ class DriveParams:
     prior_every_s: float = 2.0
     patch_radius_m: float = 75.0
     replan_s: float = 2.0
+    replan_hysteresis: float = 0.25
     planning_resolution_m: float = 1.0
     default_cost: float = 48.0
     objective: str = "cost"
     risk_z: float = 0.0
+    prior_cap: float = 1000.0
     goal_radius_m: float = 2.0
     stuck_s: float = 120.0
     guide_radius_m: float = 30.0
@@ -144,6 +151,7 @@ def drive(
         params.default_cost,
         objective=params.objective,
         risk_z=params.risk_z,
+        prior_cap=params.prior_cap,
     )
     if mode == "oracle":
         pmap.set_prior_everywhere(world.cost)
@@ -189,7 +197,10 @@ def drive(
                 if tuple(visited[-1]) != here:  # re-planned between two centres
                     visited.append(here)
                 cells = pmap.plan(here, goal_cell)
-                path = None
+                if _keep(pmap, path, here, cells, blocked_ahead, params.replan_hysteresis):
+                    cells = None  # (path stays)
+                else:
+                    path = None
                 if cells is not None:
                     # back to its own cell's centre first, so that it moves along grid
                     # steps (a straight line from off-centre could cut a blocked corner),
@@ -250,6 +261,25 @@ def _result(mode, finished, t, distance, lethal, stuck, replans, track, visited)
         np.array(track),
         np.array(visited, np.int64),
     )
+
+
+def _keep(
+    pmap: PlanningMap,
+    path: NDArray[np.float64] | None,
+    here: tuple[int, int],
+    cells: NDArray[np.int64] | None,
+    blocked_ahead: bool,
+    hysteresis: float,
+) -> bool:
+    """Whether to keep following `path` (waypoints ahead) rather than the new plan `cells`
+    (from `here`): only if it is not blocked and the new plan is not cheaper by more than
+    `hysteresis` of its cost on the map now."""
+    if hysteresis <= 0 or path is None or blocked_ahead or cells is None or len(path) < 2:
+        return False
+    ahead = np.array([here, *(pmap.cell_of(x, y) for x, y in path)], np.int64)
+    ahead = ahead[np.r_[True, np.any(ahead[1:] != ahead[:-1], axis=1)]]
+    kept = pmap.path_cost(ahead)
+    return bool(np.isfinite(kept) and kept <= (1 + hysteresis) * pmap.path_cost(cells))
 
 
 def _blocked(pmap: PlanningMap, points: NDArray[np.float64]) -> bool:

@@ -14,7 +14,12 @@ its scene cells' costs (conservative: one lethal scene cell blocks the block). L
    as an impassable prediction, otherwise as the cost exp(μ + z·σ_p) for a risk weight z;
 3. default_cost — everywhere else (what a vehicle without a prior assumes).
 Cells whose log-odds is > 0 are impassable; the prior never blocks (a prediction can be
-wrong), it only makes cells expensive.
+wrong), it only makes cells expensive — and at most `prior_cap` per metre: a prediction of
+"impassable" that is wrong costs the vehicle a detour, one that is right is confirmed by
+perception on approach, so weighing it as the lethal cost (`COST_MAX` per metre, over a
+thousand times an unknown cell's default) would send the vehicle on any detour through
+unknown ground up to a thousand times longer (measured on the bundled scene: MOLL wandered
+for 30 min on a course that perception alone finished in 13; README).
 
 The planner minimises `objective`: "cost" — the distance-ratio cost itself (cost ×
 distance, the seed's); or "time" — seconds per metre at the speed model's speed for the
@@ -67,7 +72,8 @@ def plan_weight(cost: NDArray, objective: str, blocked_above: float) -> NDArray[
 @dataclass
 class PlanningMap:
     """grid: the scene grid; factor: scene cells per planning cell along each axis;
-    risk_z: the prior's cost is exp(μ + risk_z·σ_p); lethal_*: the fusion's log-odds
+    risk_z: the prior's cost is exp(μ + risk_z·σ_p); prior_cap: the most a prior
+    prediction weighs as (an impassable prediction included); lethal_*: the fusion's log-odds
     steps and bound (nats)."""
 
     grid: GridSpec
@@ -76,6 +82,7 @@ class PlanningMap:
     blocked_above: float = 30000.0
     objective: str = "cost"
     risk_z: float = 0.0
+    prior_cap: float = COST_MAX
     lethal_hit: float = 3.0
     lethal_miss: float = 1.0
     lethal_clamp: float = 10.0
@@ -210,11 +217,12 @@ class PlanningMap:
         r0, c0 = i0 * f - row0, j0 * f - col0
         part = np.s_[r0 : r0 + (i1 - i0) * f, c0 : c0 + (j1 - j0) * f]
         m, sd = mu[part].astype(np.float64), sigma[part].astype(np.float64)
+        cap = min(self.prior_cap, COST_MAX)
         cost = np.clip(np.exp(np.minimum(m + self.risk_z * sd, math.log(COST_MAX))), COST_MIN, None)
         p_lethal = ndtr((m - math.log(self.blocked_above)) / np.maximum(sd, 1e-6))
-        lethal = plan_weight(np.array(COST_MAX), self.objective, self.blocked_above)
+        lethal = plan_weight(np.array(cap), self.objective, self.blocked_above)
         weight = (1 - p_lethal) * plan_weight(
-            np.minimum(cost, np.nextafter(self.blocked_above, 0)),
+            np.minimum(cost, min(np.nextafter(self.blocked_above, 0), cap)),
             self.objective,
             self.blocked_above,
         ) + p_lethal * lethal
@@ -240,6 +248,14 @@ class PlanningMap:
         """Planning weight per metre of each planning cell (see `plan_weight`); inf =
         impassable."""
         return self._weights(self.perceived, self.prior, self.blocked)
+
+    def path_cost(self, cells: NDArray[np.int64]) -> float:
+        """The planning cost (weight × metres) of a path through planning cells (n, 2) on
+        the map now, as the planner counts it: a step u → v costs its length × the mean of
+        the two cells' weights (inf if a cell is impassable)."""
+        weight = self.plan_cost()[cells[:, 0], cells[:, 1]]
+        steps = np.hypot(*np.diff(cells, axis=0).T) * self.resolution
+        return float(np.sum(steps * (weight[1:] + weight[:-1]) / 2))
 
     def plan(self, start: tuple[int, int], goal: tuple[int, int]) -> NDArray[np.int64] | None:
         """Planning cells (n, 2) of the least-cost path, None if there is none."""
