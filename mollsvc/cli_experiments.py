@@ -556,7 +556,7 @@ def add_experiment_commands(
         "--replan-hysteresis",
         type=float,
         default=DriveParams().replan_hysteresis,
-        help="a new plan replaces the path followed only if cheaper by more than this share",
+        help="a new plan replaces the path followed only if that costs over (1 + this) × it",
     )
     p.add_argument(
         "--prior-cap",

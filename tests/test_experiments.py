@@ -160,3 +160,45 @@ def test_experiments_fit_the_mixture_size_asked_for(tmp_path, capsys):
     assert [n for n in names if n.startswith("gmm_")] == ["gmm_0", "gmm_1", "gmm_2"]
     assert main([*argv, *short, "--mixture-components", "0"]) == 2
     assert "--mixture-components must be ≥ 1" in capsys.readouterr().err
+
+
+def test_a_scene_given_as_files_is_not_reused_with_another_mixture_size(
+    tmp_path, capsys, shared_data
+):
+    tile = shared_data / "dubai" / "tile_5"
+    if not tile.is_dir():
+        pytest.skip(f"{tile} not found")
+    argv = [
+        "experiment",
+        "table1",
+        "--data-dir",
+        str(tmp_path / "data"),
+        "--out",
+        str(tmp_path / "out"),
+        "--image",
+        str(tile / "images" / "image_part_001.jpg"),
+        "--labels",
+        str(tile / "masks" / "image_part_001.png"),
+        "--legend",
+        str(shared_data / "dubai" / "legend.json"),
+        "--pixel-size",
+        "0.5",
+        "--origin",
+        "300000,2700000",
+        "--crs",
+        "EPSG:32640",
+        "--courses",
+        "1",
+        "--min-distance",
+        "60",
+        "--max-distance",
+        "90",
+    ]
+    assert main(argv) == 0
+    capsys.readouterr()
+    assert main([*argv, "--mixture-components", "4"]) == 2
+    err = capsys.readouterr().err
+    from mollsvc.features import FeatureParams
+
+    held = FeatureParams.mixture_components
+    assert f"scene image_part_001 is there with {held} mixture components, not 4" in err

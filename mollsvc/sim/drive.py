@@ -9,8 +9,8 @@ everywhere (the limit of what any prior can give).
 Vehicle model: speed = `mollsvc.costs.speed_mps` of the true cost of the cell it is in;
 it follows the planned path through planning-cell centres. Re-plans every `replan_s` and
 whenever its map says the next part of the path became impassable. A re-plan keeps the
-path it follows unless the new one is cheaper by more than `replan_hysteresis` (a share of
-the kept path's cost on the map now): a map that changes a little every pull (a learning
+path it follows unless that path now costs more than (1 + `replan_hysteresis`) × the new
+plan (both on the map now): a map that changes a little every pull (a learning
 prior) then does not turn the vehicle back and forth between two near-equal routes.
 
 Interventions (counted, the run continues):
@@ -68,7 +68,7 @@ class DriveParams:
     push are sent as one batch (a tick: every tick's own batch; at most prior_every_s, so
     every prior pull sees every sample sensed before it); prior_every_s / patch_radius_m:
     the prior pulls; replan_s; replan_hysteresis: a new plan replaces the path followed
-    only if it is cheaper by more than this share of that path's cost;
+    only if that path costs more than (1 + this) × the new plan;
     planning_resolution_m: planning cell size (a whole number of scene cells);
     default_cost: assumed where nothing is known; objective, risk_z, prior_cap: the
     planner's (`PlanningMap`); goal_radius_m; stuck_s; guide_radius_m; max_time_s."""
@@ -272,8 +272,8 @@ def _keep(
     hysteresis: float,
 ) -> bool:
     """Whether to keep following `path` (waypoints ahead) rather than the new plan `cells`
-    (from `here`): only if it is not blocked and the new plan is not cheaper by more than
-    `hysteresis` of its cost on the map now."""
+    (from `here`): only if it is not blocked and costs at most (1 + `hysteresis`) × the new
+    plan, both on the map now."""
     if hysteresis <= 0 or path is None or blocked_ahead or cells is None or len(path) < 2:
         return False
     ahead = np.array([here, *(pmap.cell_of(x, y) for x, y in path)], np.int64)
