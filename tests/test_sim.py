@@ -218,3 +218,17 @@ def test_path_cost_is_the_planners_own_count_and_a_near_equal_plan_keeps_the_pat
     assert not _keep(pmap, following, start, best.cells, False, extra * 0.99)
     assert not _keep(pmap, following, start, best.cells, True, 10.0)  # blocked ahead
     assert not _keep(pmap, following, start, best.cells, False, 0.0)  # no hysteresis
+
+
+def test_one_mission_driven_over_several_runs_learns_every_runs_batches(setup, course):
+    service, scene, world = setup
+    mission = service.create_mission(scene).id
+    client = InProcessClient(service, mission)
+    params = DriveParams(max_time_s=10.0)
+    runs = [
+        drive(world, course.start, course.goal, "moll", client=client, params=params, seed=s)
+        for s in (0, 1)
+    ]
+    record = service.mission(mission)
+    assert not any(r.finished for r in runs)
+    assert record.n_batches == 2 * 50  # 10 s at 5 Hz, twice: none taken for a retry

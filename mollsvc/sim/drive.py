@@ -26,6 +26,7 @@ A run that has not reached the goal after `max_time_s` ends unfinished.
 from __future__ import annotations
 
 import math
+import uuid
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -135,8 +136,12 @@ def drive(
     perception: Perception | None = None,
     seed: int = 0,
     on_tick=None,
+    run_id: str | None = None,
 ) -> RunResult:
-    """Drive from `start` to `goal` (x, y metres in the scene CRS) in `mode`."""
+    """Drive from `start` to `goal` (x, y metres in the scene CRS) in `mode`. The sample
+    batches' ids are `<run_id>-t<tick>` (run_id: a new random one by default), so that one
+    mission driven over several runs learns every run's batches: the service drops a batch
+    whose id it has applied before (a retry)."""
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}")
     if mode == "moll" and client is None:
@@ -144,6 +149,7 @@ def drive(
     params = params or DriveParams()
     perception = perception or Perception()
     rng = np.random.default_rng(seed)
+    run_id = run_id or uuid.uuid4().hex[:12]
     factor = max(1, round(params.planning_resolution_m / world.grid.resolution))
     pmap = PlanningMap(
         world.grid,
@@ -182,7 +188,9 @@ def drive(
         if mode == "moll":
             unsent.append(samples[samples[:, 3] <= params.push_range_m])
             if t >= next_push or t >= next_prior:
-                client.push(f"t{tick:06d}", np.vstack(unsent), (float(pos[0]), float(pos[1])))
+                client.push(
+                    f"{run_id}-t{tick:06d}", np.vstack(unsent), (float(pos[0]), float(pos[1]))
+                )
                 unsent.clear()
                 next_push = t + min(params.push_every_s, params.prior_every_s) - 1e-9
             if t >= next_prior:
