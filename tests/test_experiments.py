@@ -11,6 +11,13 @@ from PIL import Image
 from api.cli import main
 
 
+def dubai_grid(shared_data) -> list[str]:
+    """The Dubai legend and the grid to assign to its (not georeferenced) images."""
+    legend = str(shared_data / "dubai" / "legend.json")
+    grid = ["--pixel-size", "0.5", "--origin", "300000,2700000", "--crs", "EPSG:32640"]
+    return ["--legend", legend, *grid]
+
+
 def test_table1_on_the_sample_scene(tmp_path, capsys):
     out = tmp_path / "out"
     argv = ["experiment", "table1", "--data-dir", str(tmp_path / "data"), "--out", str(out)]
@@ -38,14 +45,7 @@ def test_learning_curve_with_a_hand_trained_baseline_from_another_scene(
         str(tmp_path / "data"),
         "--out",
         str(out),
-        "--legend",
-        str(shared_data / "dubai" / "legend.json"),
-        "--pixel-size",
-        "0.5",
-        "--origin",
-        "300000,2700000",
-        "--crs",
-        "EPSG:32640",
+        *dubai_grid(shared_data),
         "--train",
         str(tile / "images" / "image_part_001.jpg"),
         str(tile / "masks" / "image_part_001.png"),
@@ -179,14 +179,7 @@ def test_a_scene_given_as_files_is_not_reused_with_another_mixture_size(
         str(tile / "images" / "image_part_001.jpg"),
         "--labels",
         str(tile / "masks" / "image_part_001.png"),
-        "--legend",
-        str(shared_data / "dubai" / "legend.json"),
-        "--pixel-size",
-        "0.5",
-        "--origin",
-        "300000,2700000",
-        "--crs",
-        "EPSG:32640",
+        *dubai_grid(shared_data),
         "--courses",
         "1",
         "--min-distance",

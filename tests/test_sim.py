@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mollsvc.planning import least_cost_path
+from mollsvc.planning import least_cost_path, path_cost
 from mollsvc.service.missions import MissionService
 from mollsvc.service.scenes import register_sample_scene
 from mollsvc.sim.courses import DRIVABLE_MAX_COST, draw_courses
@@ -208,10 +208,12 @@ def test_path_cost_is_the_planners_own_count_and_a_near_equal_plan_keeps_the_pat
     pmap.perceived[:] = rng.uniform(16, 200, pmap.shape).astype(np.float32)
     start, goal = (40, 40), (40, 100)
     best = least_cost_path(pmap.plan_cost(), start, goal, resolution=pmap.resolution)
-    assert pmap.path_cost(best.cells) == pytest.approx(best.cost, rel=1e-9)
+    assert path_cost(pmap.plan_cost(), best.cells, pmap.resolution) == pytest.approx(
+        best.cost, rel=1e-9
+    )
     # a path followed now: a detour north of the best one, through cell centres
     detour = np.array([(40 - min(c - 40, 100 - c, 6), c) for c in range(40, 101)], np.int64)
-    extra = pmap.path_cost(detour) / best.cost - 1
+    extra = path_cost(pmap.plan_cost(), detour, pmap.resolution) / best.cost - 1
     assert 0 < extra < 1
     following = np.vstack([pmap.centre(detour[1:-1]), pmap.centre(detour[-1:])])
     assert _keep(pmap, following, start, best.cells, False, extra * 1.01)

@@ -8,6 +8,7 @@ from mollsvc.planning.grid_paths import (
     cost_to_go,
     least_cost_path,
     offsets,
+    path_cost,
     step_lengths,
 )
 from mollsvc.planning.legs import CostReader, Crop, Leg, crop_around, plan_leg
@@ -24,6 +25,7 @@ __all__ = [
     "crop_around",
     "least_cost_path",
     "offsets",
+    "path_cost",
     "plan_leg",
     "step_lengths",
 ]

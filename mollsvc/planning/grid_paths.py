@@ -126,6 +126,16 @@ def least_cost_path(
     return search.path(goal_cell)
 
 
+def path_cost(cost: ArrayLike, cells: ArrayLike, resolution: float = 1.0) -> float:
+    """The cost (cost × metres) of a path through `cells` (n, 2) (row, col), each step to a
+    neighbour, on `cost` (rows, cols) per metre, by this module's convention: a step u → v
+    costs its length × (cost[u] + cost[v]) / 2 (inf through an impassable cell's inf)."""
+    cells = np.asarray(cells)
+    weight = np.asarray(cost, np.float64)[cells[:, 0], cells[:, 1]]
+    steps = np.hypot(*np.diff(cells, axis=0).T) * resolution
+    return float(np.sum(steps * (weight[1:] + weight[:-1]) / 2))
+
+
 class GridSearch:
     """One validated search problem on a cost grid, and the arrays of its last run.
 

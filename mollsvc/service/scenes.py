@@ -221,12 +221,13 @@ def warm_feature_blocks(store: SceneStore, max_bytes: int) -> list[str]:
             continue
         try:
             reader = scene.reader(feature_layer_name(fs_id))
-            if reader.decoded_bytes() > left:
+            size = reader.decoded_bytes()
+            if size > left:
                 continue
             reader.preload()
         except (OSError, TilesError) as exc:  # a scene that cannot be read stays cold
             log.warning("scene %s: feature blocks not read into the cache: %s", scene.name, exc)
             continue
-        left -= reader.decoded_bytes()
+        left -= size
         warmed.append(scene.name)
     return warmed

@@ -34,7 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mollsvc.costs import speed_mps
-from mollsvc.planning import cost_to_go
+from mollsvc.planning import cost_to_go, path_cost
 from mollsvc.sim.perception import Perception, Sensor
 from mollsvc.sim.planner import PlanningMap, block_max
 from mollsvc.sim.world import LETHAL_COST, World
@@ -286,8 +286,11 @@ def _keep(
         return False
     ahead = np.array([here, *(pmap.cell_of(x, y) for x, y in path)], np.int64)
     ahead = ahead[np.r_[True, np.any(ahead[1:] != ahead[:-1], axis=1)]]
-    kept = pmap.path_cost(ahead)
-    return bool(np.isfinite(kept) and kept <= (1 + hysteresis) * pmap.path_cost(cells))
+    cost = pmap.plan_cost()
+    kept = path_cost(cost, ahead, pmap.resolution)
+    return bool(
+        np.isfinite(kept) and kept <= (1 + hysteresis) * path_cost(cost, cells, pmap.resolution)
+    )
 
 
 def _blocked(pmap: PlanningMap, points: NDArray[np.float64]) -> bool:

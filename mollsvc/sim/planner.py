@@ -249,14 +249,6 @@ class PlanningMap:
         impassable."""
         return self._weights(self.perceived, self.prior, self.blocked)
 
-    def path_cost(self, cells: NDArray[np.int64]) -> float:
-        """The planning cost (weight × metres) of a path through planning cells (n, 2) on
-        the map now, as the planner counts it: a step u → v costs its length × the mean of
-        the two cells' weights (inf if a cell is impassable)."""
-        weight = self.plan_cost()[cells[:, 0], cells[:, 1]]
-        steps = np.hypot(*np.diff(cells, axis=0).T) * self.resolution
-        return float(np.sum(steps * (weight[1:] + weight[:-1]) / 2))
-
     def plan(self, start: tuple[int, int], goal: tuple[int, int]) -> NDArray[np.int64] | None:
         """Planning cells (n, 2) of the least-cost path, None if there is none."""
         cost = self.plan_cost()
