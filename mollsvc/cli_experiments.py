@@ -162,7 +162,7 @@ def _drive_moll(
         every_s=every_s,
         max_time_s=args.minutes * 60,
         params=EXPERIMENT_DRIVE,
-        hyper=Hyperparameters(learner=learner) if learner else None,
+        hyper=_hyper(args, learner),
         references=references,
     )
 
@@ -184,7 +184,7 @@ def _cmd_table1(args: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from None
 
     def new_client(course, learner: str | None) -> InProcessClient:
-        hyper = Hyperparameters(learner=learner) if learner else None
+        hyper = _hyper(args, learner)
         return InProcessClient(service, service.create_mission(name, hyper).id)
 
     columns = {
@@ -214,6 +214,7 @@ def _cmd_table1(args: argparse.Namespace) -> int:
         "objective": args.objective,
         "replan_hysteresis": params.replan_hysteresis,
         "prior_cap": params.prior_cap,
+        "component_noise": not args.shared_noise,
         **summary(results, courses),
     }
     out = _out(args)
@@ -269,6 +270,7 @@ def _cmd_learning_curve(args: argparse.Namespace) -> int:
     curve, mission = _drive_moll(args, service, name, world, args.every, args.learner, maps)
     report.update(
         learner=args.learner,
+        component_noise=not args.shared_noise,
         mission=mission,
         times_s=curve.times_s,
         moll_mae=curve.moll_mae,
@@ -496,6 +498,15 @@ def _plot_selection(report: dict, path: Path) -> None:
         ax.legend(fontsize=8)
 
 
+def _hyper(args: argparse.Namespace, learner: str | None) -> Hyperparameters | None:
+    """A MOLL mission's hyperparameters: the service's defaults, with `learner` and the
+    noise option if the experiment has them (None: all defaults)."""
+    shared = getattr(args, "shared_noise", False)
+    if not learner and not shared:
+        return None
+    return Hyperparameters(learner=learner or "seed", component_noise=not shared)
+
+
 def _learner_option(p: argparse.ArgumentParser) -> None:
     from mollsvc.learning import LEARNERS
 
@@ -504,6 +515,12 @@ def _learner_option(p: argparse.ArgumentParser) -> None:
         choices=LEARNERS,
         default="experts",
         help="MOLL's learner (the seed's linear model is always driven too, for comparison)",
+    )
+    p.add_argument(
+        "--shared-noise",
+        action="store_true",
+        help="one σ_l for every mixture component (default: the experts learner fits each "
+        "component's own)",
     )
 
 

@@ -18,6 +18,7 @@ from mollsvc.learning import (
     BayesianLinearModel,
     EvidenceProfile,
     FeatureMap,
+    GroupNoise,
     SufficientStats,
     ard,
     fuse,
@@ -407,7 +408,7 @@ def test_model_serialisation_round_trips_exactly_through_npz(alpha):
     buf.seek(0)
     with np.load(buf) as arrays:
         back = BayesianLinearModel.from_arrays(dict(arrays))
-    for name in ("G", "b", "compensation"):
+    for name in ("G", "b", "q", "compensation"):
         np.testing.assert_array_equal(getattr(back.stats, name), getattr(model.stats, name))
     assert (back.stats.yy, back.stats.n, back.stats.sy) == (
         model.stats.yy,
@@ -454,6 +455,99 @@ def test_experts_posterior_equals_one_independent_regression_per_mixture_compone
         ref_mu, ref_sd = ref.predict(stack[rows])
         np.testing.assert_allclose(mu[rows], ref_mu, atol=1e-10)
         np.testing.assert_allclose(sd[rows], ref_sd, atol=1e-10)
+
+
+def _three_noisy_components(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, FeatureMap]:
+    """Stack rows (const, a, b, gmm_0..2), labels whose noise differs by component
+    (0.1, 0.5, 2.0 ln cost) and each row's component; the experts map of the stack."""
+    rng = np.random.default_rng(seed)
+    n = 450
+    X, _, _ = make_data(n, 3, seed=seed)
+    comp = rng.integers(0, 3, n)
+    members = np.eye(3)[comp] * 1.5 - 0.5 + 0.1 * rng.uniform(size=(n, 3))
+    stack = np.hstack([X, members])
+    slope = np.array([1.0, -1.0, 0.5])[comp]
+    y = 3.0 + slope * X[:, 1] + np.array([0.1, 0.5, 2.0])[comp] * rng.standard_normal(n)
+    fmap = FeatureMap(("const", "a", "b", "gmm_0", "gmm_1", "gmm_2"), learner="experts")
+    return stack, y, comp, fmap
+
+
+def test_group_noise_gives_each_component_the_sigma_its_evidence_and_prior_choose():
+    """Reference per component: the dense evidence log N(y | 0, s²I + X A⁻¹ Xᵀ) of its rows
+    plus the prior -½ν(log s² + s0²/s²), maximised by scipy over σ_l; then one regression per
+    component with that σ_l. The grouped model's σ_l, posterior, σ_p and evidence match."""
+    stack, y, comp, fmap = _three_noisy_components(21)
+    alpha, sigma_l, sigma_g, nu = 0.4, 0.7, 0.2, 15.0
+    members, indicators = fmap.noise_groups()
+    model = BayesianLinearModel(
+        fmap.dim,
+        alpha=alpha,
+        sigma_l=sigma_l,
+        sigma_g=sigma_g,
+        group_noise=GroupNoise(members, indicators, prior_n=nu),
+    )
+    model.learn(fmap(stack), y)
+    np.testing.assert_allclose(model.stats.q, fmap(stack).T @ y**2, rtol=1e-12)
+    s0 = sigma_l**2 + sigma_g**2
+    mu, sd = model.predict(fmap(stack))
+    evidence = 0.0
+    fitted = model.group_sigma_l()
+    for j in range(3):
+        rows = comp == j
+        Xj, yj = stack[rows], y[rows]
+        cov0 = Xj @ Xj.T / alpha
+
+        def objective(t: float, Xj=Xj, yj=yj, cov0=cov0) -> float:
+            s2 = np.exp(2 * t) + sigma_g**2
+            ev = scipy.stats.multivariate_normal(np.zeros(len(yj)), cov0 + s2 * np.eye(len(yj)))
+            return -(ev.logpdf(yj) - 0.5 * nu * (np.log(s2) + s0 / s2))
+
+        best = scipy.optimize.minimize_scalar(
+            objective,
+            bounds=(np.log(1e-3), np.log(10)),
+            method="bounded",
+            options={"xatol": 1e-9},
+        )
+        np.testing.assert_allclose(fitted[j], np.exp(best.x), rtol=1e-4)
+        ref = BayesianLinearModel(6, alpha=alpha, sigma_l=fitted[j], sigma_g=sigma_g).learn(Xj, yj)
+        np.testing.assert_allclose(model.posterior().mean[j::3], ref.posterior().mean, atol=1e-9)
+        ref_mu, ref_sd = ref.predict(Xj)
+        np.testing.assert_allclose(mu[rows], ref_mu, atol=1e-9)
+        np.testing.assert_allclose(sd[rows], ref_sd, atol=1e-9)
+        evidence += ref.log_evidence()
+    np.testing.assert_allclose(model.log_evidence(), evidence, rtol=1e-10)
+    # the noisy component is predicted with a wide σ_p, the quiet one narrow
+    assert fitted[0] < 0.3 < 1.5 < fitted[2]
+    assert np.median(sd[comp == 2]) > 1.0 > 0.5 > np.median(sd[comp == 0])
+
+
+def test_group_noise_falls_back_to_the_shared_sigma_where_it_cannot_be_fitted():
+    """A component with no examples keeps σ_l; statistics saved before q existed (no q, a
+    shorter compensation) load with q unknown and predict exactly as one shared σ_l; and
+    an example with features in two groups is refused."""
+    stack, y, comp, fmap = _three_noisy_components(5)
+    groups = GroupNoise(*fmap.noise_groups())
+    some = comp != 1
+    model = BayesianLinearModel(fmap.dim, sigma_l=0.6, sigma_g=0.3, group_noise=groups)
+    model.learn(fmap(stack[some]), y[some])
+    assert model.group_sigma_l()[1] == 0.6
+    old = model.stats.to_arrays()
+    k = fmap.dim
+    del old["q"]
+    old["compensation"] = np.delete(old["compensation"], np.s_[k * k + k : k * k + 2 * k])
+    stats = SufficientStats.from_arrays(old)
+    assert np.isnan(stats.q).all()
+    legacy = BayesianLinearModel(k, sigma_l=0.6, sigma_g=0.3, stats=stats, group_noise=groups)
+    shared = BayesianLinearModel(k, sigma_l=0.6, sigma_g=0.3).learn(fmap(stack[some]), y[some])
+    assert legacy.group_sigma_l() is None
+    np.testing.assert_allclose(legacy.predict(fmap(stack))[1], shared.predict(fmap(stack))[1])
+    mixed = fmap(stack[:5])
+    mixed[:, 1] = 1.0  # a second component's constant
+    bad = BayesianLinearModel(k, group_noise=groups).learn(mixed, y[:5])
+    with pytest.raises(ValueError, match="more than one group"):
+        bad.posterior()
+    assert FeatureMap(fmap.stack_names, learner="pooled").noise_groups() is None
+    assert FeatureMap(fmap.stack_names, ("a", "gmm_0", "gmm_1"), "experts").noise_groups() is None
 
 
 def test_pooled_experts_are_the_shared_bands_beside_the_experts():

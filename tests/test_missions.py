@@ -33,6 +33,7 @@ from rasterio.windows import Window
 
 from mollsvc.errors import IncompatibleFeatureSet
 from mollsvc.features import FeatureParams
+from mollsvc.learning import BayesianLinearModel, SufficientStats
 from mollsvc.service.missions import Hyperparameters, MissionService
 from mollsvc.service.predictions import write_prediction_tif
 from mollsvc.service.scenes import FeatureSetRegistry
@@ -320,12 +321,15 @@ def test_an_alignment_offset_reads_the_features_of_the_shifted_cells(mission_sce
     check_prediction(pred, stats, HYPER, window_features(shifted, window))
 
 
+@pytest.mark.parametrize("component_noise", [False, True])
 def test_an_experts_mission_predicts_the_closed_form_posterior_of_per_component_features(
-    mission_scene, tmp_path
+    mission_scene, tmp_path, component_noise
 ):
     """The ledger by hand, each example's features expanded by hand (feature b of
     component j at weight b·c + j, where j is the largest membership), then the dense
-    posterior: the service's prediction matches it."""
+    posterior: the service's prediction matches it. With a noise per component (and no
+    prior weight on it), component j's σ_l is the ML-II σ_l of a separate regression on its
+    own examples, and the dense posterior weighs each example by its component's noise."""
     data_dir, scene = mission_scene
     service = MissionService(SceneStore(data_dir), MissionStore(f"sqlite:///{tmp_path}/m.db"))
     fs_id = scene.manifest["default_feature_set"]
@@ -334,37 +338,63 @@ def test_an_experts_mission_predicts_the_closed_form_posterior_of_per_component_
     grid, k = Grid.of(scene), features.shape[-1]
     members = [i for i, n in enumerate(names) if n.startswith("gmm_")]
     c = len(members)
-    hyper = Hyperparameters(alpha=0.8, sigma_l=0.4, sigma_g=0.3, learner="experts")
+    hyper = Hyperparameters(
+        alpha=0.8,
+        sigma_l=0.4,
+        sigma_g=0.3,
+        learner="experts",
+        component_noise=component_noise,
+        noise_prior_n=0.0,
+    )
     mission = service.create_mission(scene.name, hyper).id
     log = random_log(grid, 300, seed=61, rows=(20, 300), cols=(30, 400), max_range=8.0)
     log.cost = labels_from_features(features, log, grid, 61)
     for b in log.batches([150, 150], "e"):
         service.ingest(mission, b)
 
-    def by_hand(X: np.ndarray) -> np.ndarray:
-        out = np.zeros((len(X), k * c))
+    def by_hand(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        out, comp = np.zeros((len(X), k * c)), np.zeros(len(X), np.int64)
         for i, x in enumerate(X):
-            j = int(np.argmax(x[members]))
+            comp[i] = j = int(np.argmax(x[members]))
             for band in range(k):
                 out[i, band * c + j] = x[band]
-        return out
+        return out, comp
 
     ledger = reference_examples(grid, log, hyper.max_range_m, hyper.range_bucket_m)
     cells = np.array(sorted(ledger), np.int64)
     y = np.array([np.mean(ledger[cell][1]) for cell in cells])
     X = features.reshape(-1, k)[cells]
     ok = np.isfinite(X).all(axis=1)
-    Phi = by_hand(X[ok])
-    s2 = hyper.sigma_l**2 + hyper.sigma_g**2
-    V = np.linalg.inv(hyper.alpha * np.eye(k * c) + Phi.T @ Phi / s2)
-    beta = V @ Phi.T @ y[ok] / s2
+    Phi, comp = by_hand(X[ok])
+    var_l = np.full(c, hyper.sigma_l**2)
+    if component_noise:
+        for j in range(c):
+            rows = comp == j
+            if rows.any():
+                one = BayesianLinearModel(k, alpha=hyper.alpha, sigma_g=hyper.sigma_g)
+                var_l[j] = one.learn(X[ok][rows], y[ok][rows]).ml2_sigma_l() ** 2
+        assert np.ptp(var_l**0.5) > 0.1  # the components differ: the test can tell them apart
+        sigmas = service.summary(mission)["component_sigma_l"]
+        np.testing.assert_allclose(sigmas, var_l**0.5, rtol=1e-5, atol=1e-6)
+    s2 = var_l[comp] + hyper.sigma_g**2
+    V = np.linalg.inv(hyper.alpha * np.eye(k * c) + Phi.T @ (Phi / s2[:, None]))
+    beta = V @ Phi.T @ (y[ok] / s2)
     window = Window(150, 100, 60, 40)
     Xw = window_features(features, window).reshape(-1, k)
     pred = service.predict(mission, window)
     valid = np.isfinite(Xw).all(axis=1)
-    Pw = by_hand(Xw[valid])
+    Pw, comp_w = by_hand(Xw[valid])
     mu = Pw @ beta
-    sigma = np.sqrt(hyper.sigma_l**2 + np.einsum("ij,jk,ik->i", Pw, V, Pw))
+    sigma = np.sqrt(var_l[comp_w] + np.einsum("ij,jk,ik->i", Pw, V, Pw))
     np.testing.assert_allclose(pred.mu.reshape(-1)[valid], mu, rtol=1e-5, atol=MU_ATOL)
     np.testing.assert_allclose(pred.sigma.reshape(-1)[valid], sigma, rtol=1e-5, atol=1e-5)
     assert len(service.summary(mission)["weights"]) == k * c
+    if component_noise:  # statistics saved before q existed are completed on first open
+        with service.missions.transaction(mission) as txn:
+            arrays = txn.record.stats.to_arrays()
+            del arrays["q"]
+            txn.save(txn.record.evolve(stats=SufficientStats.from_arrays(arrays)))
+        assert np.isnan(service.missions.get(mission).stats.q).all()
+        fresh = MissionService(SceneStore(data_dir), MissionStore(f"sqlite:///{tmp_path}/m.db"))
+        again = fresh.summary(mission)["component_sigma_l"]
+        np.testing.assert_allclose(again, var_l**0.5, rtol=1e-5, atol=1e-6)

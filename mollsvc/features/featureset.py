@@ -18,6 +18,10 @@ from mollsvc.features.mixture import MixtureModel
 from mollsvc.features.texture import gabor_radius, odd_window
 
 FORMAT_VERSION = 1
+MEMBERSHIP_PREFIX = "gmm_"
+"""Name prefix of the mixture-membership bands (gmm_0, gmm_1, …)."""
+CONSTANT_BAND = "const"
+"""Name of the constant band (1 everywhere): the intercept."""
 
 
 @dataclass(frozen=True)
@@ -76,8 +80,8 @@ class FeatureSet:
 
     @property
     def names(self) -> tuple[str, ...]:
-        gmm = tuple(f"gmm_{i}" for i in range(self.mixture.components))
-        return (*self.raw_names, *gmm, "const")
+        gmm = tuple(f"{MEMBERSHIP_PREFIX}{i}" for i in range(self.mixture.components))
+        return (*self.raw_names, *gmm, CONSTANT_BAND)
 
     @property
     def id(self) -> str:

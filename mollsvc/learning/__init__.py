@@ -1,7 +1,13 @@
 """Online learners: scoped Bayesian linear regression, its evidence, and ARD (DESIGN.md §2)."""
 
 from mollsvc.learning.ard import ARDResult, ard
-from mollsvc.learning.blr import BayesianLinearModel, Posterior, SufficientStats, fuse
+from mollsvc.learning.blr import (
+    BayesianLinearModel,
+    GroupNoise,
+    Posterior,
+    SufficientStats,
+    fuse,
+)
 from mollsvc.learning.evidence import EvidenceProfile, log_evidence, prior_precision
 from mollsvc.learning.expansion import LEARNERS, FeatureMap
 
@@ -11,6 +17,7 @@ __all__ = [
     "BayesianLinearModel",
     "EvidenceProfile",
     "FeatureMap",
+    "GroupNoise",
     "Posterior",
     "SufficientStats",
     "ard",

@@ -11,6 +11,7 @@ Units: x are feature values (rescaled to [-1, 1] by the feature set), y is ln co
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Self
@@ -40,9 +41,13 @@ def _two_sum(a: Array, b: Array) -> tuple[Array, Array]:
 class SufficientStats:
     """Weighted data statistics of a linear-Gaussian model, exactly reversible.
 
-    G (k, k) = Σ w x xᵀ, b (k,) = Σ w x y, yy = Σ w y², n = Σ w, sy = Σ w y (float64).
+    G (k, k) = Σ w x xᵀ, b (k,) = Σ w x y, q (k,) = Σ w x y², yy = Σ w y², n = Σ w,
+    sy = Σ w y (float64). q is the squared label's moment per feature: where feature j is
+    the 0/1 indicator of a group of examples (an expert's constant), q_j is the group's own
+    Σ w y², which a noise variance per group needs (`GroupNoise`). Statistics saved before q
+    existed have q = NaN (unknown; rebuilding them from the ledger restores it).
     Each is the high part (the float64 rounding) of a double-double accumulator whose low
-    parts live in `compensation` (packed as G, b, yy, n, sy). Accumulation error is then
+    parts live in `compensation` (packed as G, b, q, yy, n, sy). Accumulation error is then
     ~1e-32 of the magnitudes added, so unlearning what was learned, in any order, restores
     the statistics to float64 rounding instead of leaving drift that grows with the number of
     updates and that the posterior amplifies once most of the data is gone.
@@ -54,6 +59,7 @@ class SufficientStats:
     n: float = 0.0
     sy: float = 0.0
     compensation: Array | None = field(default=None, repr=False)
+    q: Array | None = None
 
     def __post_init__(self) -> None:
         self.G = np.array(self.G, dtype=np.float64)
@@ -61,8 +67,11 @@ class SufficientStats:
         k = self.b.shape[0] if self.b.ndim == 1 else -1
         if self.b.ndim != 1 or self.G.shape != (k, k):
             raise ValueError(f"need G (k, k) and b (k,), got {self.G.shape} and {self.b.shape}")
+        self.q = np.zeros(k) if self.q is None else np.array(self.q, dtype=np.float64)
+        if self.q.shape != (k,):
+            raise ValueError(f"need q ({k},), got {self.q.shape}")
         self.yy, self.n, self.sy = float(self.yy), float(self.n), float(self.sy)
-        size = k * k + k + 3
+        size = k * k + 2 * k + 3
         if self.compensation is None:
             self.compensation = np.zeros(size)
         self.compensation = np.array(self.compensation, dtype=np.float64)
@@ -110,13 +119,14 @@ class SufficientStats:
 
     def copy(self) -> SufficientStats:
         """An independent copy."""
-        return SufficientStats(self.G, self.b, self.yy, self.n, self.sy, self.compensation)
+        return SufficientStats(self.G, self.b, self.yy, self.n, self.sy, self.compensation, self.q)
 
     def to_arrays(self) -> dict[str, Array]:
         """The exact state as a dict of float64 arrays (for np.savez, a database blob...)."""
         return {
             "G": self.G.copy(),
             "b": self.b.copy(),
+            "q": self.q.copy(),
             "yy": np.float64(self.yy),
             "n": np.float64(self.n),
             "sy": np.float64(self.sy),
@@ -125,18 +135,20 @@ class SufficientStats:
 
     @classmethod
     def from_arrays(cls, arrays: dict[str, ArrayLike]) -> Self:
-        """Inverse of `to_arrays`; extra keys are ignored."""
-        return cls(
-            arrays["G"],
-            arrays["b"],
-            float(arrays["yy"]),
-            float(arrays["n"]),
-            float(arrays["sy"]),
-            arrays["compensation"],
-        )
+        """Inverse of `to_arrays`; extra keys are ignored. Arrays saved before q existed
+        (no "q", a compensation without q's part) load with q = NaN: unknown."""
+        G, b = np.asarray(arrays["G"], np.float64), np.asarray(arrays["b"], np.float64)
+        k = b.shape[0]
+        comp = np.asarray(arrays["compensation"], np.float64)
+        q = arrays.get("q")
+        if q is None:
+            q = np.full(k, np.nan)
+            if comp.shape == (k * k + k + 3,):
+                comp = np.concatenate([comp[: k * k + k], np.zeros(k), comp[k * k + k :]])
+        return cls(G, b, float(arrays["yy"]), float(arrays["n"]), float(arrays["sy"]), comp, q)
 
     def _batch_terms(self, X: ArrayLike, y: ArrayLike, w: ArrayLike | None) -> Array:
-        """Packed (G, b, yy, n, sy) terms of one batch, float64."""
+        """Packed (G, b, q, yy, n, sy) terms of one batch, float64."""
         X = np.asarray(X, dtype=np.float64)
         y = np.asarray(y, dtype=np.float64)
         if X.ndim == 1:
@@ -158,14 +170,15 @@ class SufficientStats:
             n = float(w.sum())
         # BLAS may not return an exactly symmetric product; Cholesky reads one triangle only.
         gram = 0.5 * (gram + gram.T)
-        terms = np.concatenate([gram.ravel(), X.T @ wy, [wy @ y, n, wy.sum()]])
+        wyy = wy * y
+        terms = np.concatenate([gram.ravel(), X.T @ wy, X.T @ wyy, [wy @ y, n, wy.sum()]])
         # Any NaN or inf in X or y reaches diag(G) or yy, so checking the k² terms suffices.
         if not np.isfinite(terms).all():
             raise ValueError("features and labels must be finite (and their squares < 1e308)")
         return terms
 
     def _packed(self) -> Array:
-        return np.concatenate([self.G.ravel(), self.b, [self.yy, self.n, self.sy]])
+        return np.concatenate([self.G.ravel(), self.b, self.q, [self.yy, self.n, self.sy]])
 
     def _accumulate(self, terms: Array, terms_low: Array | None = None) -> None:
         """Add a packed double-double (terms + terms_low) to the accumulator."""
@@ -177,17 +190,23 @@ class SufficientStats:
         k = self.k
         self.G = hi[: k * k].reshape(k, k)
         self.b = hi[k * k : k * k + k]
-        self.yy, self.n, self.sy = (float(v) for v in hi[k * k + k :])
+        self.q = hi[k * k + k : k * k + 2 * k]
+        self.yy, self.n, self.sy = (float(v) for v in hi[k * k + 2 * k :])
         self.compensation = lo
         self.version += 1
 
 
 @dataclass(frozen=True)
 class Posterior:
-    """Gaussian posterior of β: mean (k,) and lower Cholesky factor `chol` (k, k) of Λ = L Lᵀ."""
+    """Gaussian posterior of β: mean (k,) and lower Cholesky factor `chol` (k, k) of Λ = L Lᵀ.
+
+    row_noise (k,), optional: a row's model noise variance is σ_l² + xᵀ·row_noise (a
+    `GroupNoise` puts each group's σ_l,g² at its indicator feature); None adds nothing.
+    """
 
     mean: Array
     chol: Array
+    row_noise: Array | None = None
 
     def covariance(self) -> Array:
         """V = Λ⁻¹ (k, k)."""
@@ -198,9 +217,13 @@ class Posterior:
     @cached_property
     def _weights(self) -> Array:
         """W = [L⁻ᵀ | β̂] (k, k+1): a row block X @ W holds (L⁻¹x)ᵀ in its first k columns and
-        μ in the last. Computed once per posterior."""
+        μ in the next; with `row_noise`, a last column gives the row's own noise variance.
+        Computed once per posterior."""
         linv = scipy.linalg.solve_triangular(self.chol, np.eye(self.mean.shape[0]), lower=True)
-        return np.concatenate([linv.T, self.mean[:, None]], axis=1)
+        cols = [linv.T, self.mean[:, None]]
+        if self.row_noise is not None:
+            cols.append(self.row_noise[:, None])
+        return np.concatenate(cols, axis=1)
 
     def predict(
         self,
@@ -209,7 +232,7 @@ class Posterior:
         return_std: bool = True,
         chunk_rows: int = DEFAULT_CHUNK_ROWS,
     ) -> NDArray[np.floating] | tuple[NDArray[np.floating], NDArray[np.floating]]:
-        """Predictive mean μ = xᵀβ̂ and σ_p = sqrt(σ_l² + xᵀVx) of ln cost.
+        """Predictive mean μ = xᵀβ̂ and σ_p = sqrt(σ_l² + xᵀ·row_noise + xᵀVx) of ln cost.
 
         X (..., k), e.g. (N, k) or a (rows, cols, k) feature raster, float32 or float64;
         computed in that dtype (float32 carries ~1e-6 relative error), other dtypes as float64.
@@ -234,7 +257,7 @@ class Posterior:
         mean = np.empty(N, dtype)
         std = np.empty(N, dtype)
         chunk_rows = max(1, int(chunk_rows))
-        block = np.empty((min(chunk_rows, N), k + 1), dtype)
+        block = np.empty((min(chunk_rows, N), W.shape[1]), dtype)
         for start in range(0, N, chunk_rows):
             stop = min(start + chunk_rows, N)
             r = block[: stop - start]
@@ -243,6 +266,8 @@ class Posterior:
             z = r[:, :k]
             var = np.einsum("ij,ij->i", z, z)
             var += var_l
+            if self.row_noise is not None:
+                var += np.maximum(r[:, k + 1], 0)
             np.sqrt(var, out=std[start:stop])
         return mean.reshape(lead), std.reshape(lead)
 
@@ -263,6 +288,8 @@ class Posterior:
         (`mollsvc.learning.kernels.predict_stored_cells`, GIL released) computes W'ᵀ @ stored
         in float32 and the norms. Returns μ (...) and, if return_std, σ_p (...), float32.
         """
+        if self.row_noise is not None:
+            raise ValueError("a posterior with noise per row predicts on decoded features only")
         stored = np.asarray(stored)
         k = self.mean.shape[0]
         if stored.shape[:1] != (k,):
@@ -283,6 +310,97 @@ class Posterior:
         return mean.reshape(lead), std.reshape(lead)
 
 
+@dataclass(frozen=True, eq=False)
+class GroupNoise:
+    """A model noise σ_l of its own for each group of weights, in a model where every example
+    has features in one group only (the experts learner: one linear model per mixture
+    component), so the groups' regressions are independent and each has an exact evidence.
+
+    members (k,): the group (0 … g-1) of each weight; indicators (g,): the weight whose
+    feature is the group's 0/1 indicator (its constant), so the group's n and Σ y² are
+    G[j, j] and q[j]. prior_n: how many examples the prior belief is worth — each group's
+    σ_l maximises its evidence times a prior on s² = σ_l² + σ_g² whose mode is the model's
+    shared s², worth prior_n examples with that squared residual
+    (log p(s²) = -½·prior_n·(log s² + s0²/s²)). A group with no examples keeps the shared σ_l;
+    a group whose labels spread more than its features explain gets a larger one, so its
+    predictions are no longer confident.
+    """
+
+    members: NDArray[np.int64]
+    indicators: NDArray[np.int64]
+    prior_n: float = 20.0
+
+    def __post_init__(self) -> None:
+        members = np.asarray(self.members, np.int64).reshape(-1)
+        indicators = np.asarray(self.indicators, np.int64).reshape(-1)
+        g = indicators.size
+        if g == 0 or members.min(initial=0) < 0 or members.max(initial=0) >= g:
+            raise ValueError(f"members must be group numbers in [0, {g}) for {g} indicators")
+        if not (indicators < members.size).all() or not (members[indicators] == np.arange(g)).all():
+            raise ValueError("each group's indicator must be one of its own weights")
+        if not (math.isfinite(self.prior_n) and self.prior_n >= 0):
+            raise ValueError(f"prior_n must be finite and >= 0, got {self.prior_n}")
+        object.__setattr__(self, "members", members)
+        object.__setattr__(self, "indicators", indicators)
+
+    @cached_property
+    def blocks(self) -> list[NDArray[np.int64]]:
+        """The weights (indices) of each group."""
+        return [np.flatnonzero(self.members == g) for g in range(self.indicators.size)]
+
+    def sigma_l(
+        self, stats: SufficientStats, alpha: Array, sigma_l: float, sigma_g: float
+    ) -> Array | None:
+        """σ_l per group (g,) for these statistics, prior precision alpha (k,) and the shared
+        σ_l, σ_g; None when the statistics do not know q (saved before it existed)."""
+        q = stats.q[self.indicators]
+        if not np.isfinite(q).all():
+            return None
+        var_g = float(sigma_g) ** 2
+        s0 = float(sigma_l) ** 2 + var_g
+        out = np.full(self.indicators.size, float(sigma_l))
+        for g, idx in enumerate(self.blocks):
+            n = float(stats.G[self.indicators[g], self.indicators[g]])
+            if n <= 0:
+                continue
+            profile = EvidenceProfile(stats.G[np.ix_(idx, idx)], stats.b[idx], q[g], n, alpha[idx])
+
+            def objective(s2: Array, profile: EvidenceProfile = profile) -> Array:
+                return profile(s2) - 0.5 * self.prior_n * (np.log(s2) + s0 / s2)
+
+            out[g] = best_sigma_l(objective, var_g)
+        return out
+
+    def check_independent(self, G: Array) -> None:
+        """Raise ValueError unless G has no product of features of two different groups."""
+        cross = self.members[:, None] != self.members[None, :]
+        if np.any(G[cross] != 0):
+            raise ValueError("examples have features in more than one group")
+
+
+def best_sigma_l(objective, var_g: float, candidates: ArrayLike | None = None) -> float:
+    """The σ_l maximising objective(σ_l² + σ_g²) (a function of the noise variance s²,
+    vectorised). candidates: σ_l values to choose from; default a log grid over [1e-3, 10]
+    refined by bounded Brent search around the best grid point."""
+    grid = np.geomspace(1e-3, 10.0, 121) if candidates is None else candidates
+    grid = np.asarray(grid, dtype=np.float64).reshape(-1)
+    if grid.size == 0 or not np.all(np.isfinite(grid) & (grid >= 0)):
+        raise ValueError("sigma_l candidates must be finite and >= 0")
+    i = int(np.argmax(objective(grid**2 + var_g)))
+    best = float(grid[i])
+    if candidates is None:
+        lo, hi = np.log(grid[max(i - 1, 0)]), np.log(grid[min(i + 1, grid.size - 1)])
+        res = scipy.optimize.minimize_scalar(
+            lambda t: -float(objective(np.exp(2.0 * t) + var_g)),
+            bounds=(lo, hi),
+            method="bounded",
+            options={"xatol": 1e-7},
+        )
+        if -res.fun >= objective(best**2 + var_g):
+            best = float(np.exp(res.x))
+    return best
+
+
 class BayesianLinearModel:
     """Bayesian linear map from features to ln cost, learned and unlearned online.
 
@@ -291,6 +409,8 @@ class BayesianLinearModel:
     sigma_g: perception label noise σ_g (ln cost). Training noise is s² = σ_l² + σ_g².
     stats: the data statistics (default: no data). Learning into them directly, replacing
     them or changing a hyperparameter all invalidate the cached posterior.
+    group_noise: a σ_l per group of weights (`GroupNoise`), each fitted to its group's data
+    with the shared sigma_l as its prior mode; None: sigma_l everywhere.
     """
 
     def __init__(
@@ -301,6 +421,7 @@ class BayesianLinearModel:
         sigma_l: float = 0.5,
         sigma_g: float = 0.25,
         stats: SufficientStats | None = None,
+        group_noise: GroupNoise | None = None,
     ):
         self.alpha = alpha
         self.sigma_l = sigma_l
@@ -308,6 +429,11 @@ class BayesianLinearModel:
         self.stats = SufficientStats.zeros(n_features) if stats is None else stats
         if self.stats.k != n_features:
             raise ValueError(f"stats have {self.stats.k} features, model {n_features}")
+        if group_noise is not None and group_noise.members.size != n_features:
+            raise ValueError(
+                f"group noise covers {group_noise.members.size} weights, model {n_features}"
+            )
+        self.group_noise = group_noise
         if not (sigma_l >= 0 and sigma_g >= 0 and self.noise_var > 0):
             raise ValueError(f"need sigma_l, sigma_g >= 0, not both 0; got {sigma_l}, {sigma_g}")
         self.prior_precision()  # validates alpha
@@ -347,11 +473,15 @@ class BayesianLinearModel:
         s2 = self.noise_var
         if not s2 > 0:
             raise ValueError("sigma_l² + sigma_g² must be > 0")
-        key = (self.stats, self.stats.version, a.tobytes(), s2)
+        key = (self.stats, self.stats.version, a.tobytes(), s2, self.sigma_l, self.group_noise)
         cached = self._cache
         if cached is not None and cached[0][0] is key[0] and cached[0][1:] == key[1:]:
             return cached[1]
-        lam = self.stats.G / s2
+        s2w, row_noise = self._weight_noise(a)
+        r = 1.0 / np.sqrt(s2w)
+        if row_noise is not None:
+            self.group_noise.check_independent(self.stats.G)
+        lam = self.stats.G * r[:, None] * r[None, :]
         lam[np.diag_indices_from(lam)] += a
         try:
             chol = np.linalg.cholesky(lam)
@@ -360,10 +490,30 @@ class BayesianLinearModel:
                 "posterior precision is not positive definite: were examples unlearned "
                 "that had not been learned?"
             ) from exc
-        mean = scipy.linalg.cho_solve((chol, True), self.stats.b / s2)
-        post = Posterior(mean, chol)
+        mean = scipy.linalg.cho_solve((chol, True), self.stats.b / s2w)
+        post = Posterior(mean, chol, row_noise)
         self._cache = (key, post)
         return post
+
+    def group_sigma_l(self) -> Array | None:
+        """σ_l of each group (g,) as fitted to the statistics; None without group noise or
+        when the statistics predate q (then sigma_l applies everywhere)."""
+        if self.group_noise is None:
+            return None
+        return self.group_noise.sigma_l(
+            self.stats, self.prior_precision(), self.sigma_l, self.sigma_g
+        )
+
+    def _weight_noise(self, a: Array) -> tuple[Array, Array | None]:
+        """Training noise s² per weight (k,) and the posterior's row noise (k,) or None."""
+        k = self.n_features
+        sig = self.group_sigma_l()
+        if sig is None:
+            return np.full(k, self.noise_var), None
+        var_l = sig**2
+        row_noise = np.zeros(k)
+        row_noise[self.group_noise.indicators] = var_l
+        return var_l[self.group_noise.members] + float(self.sigma_g) ** 2, row_noise
 
     def covariance(self) -> Array:
         """Posterior covariance V = Λ⁻¹ of β (k, k)."""
@@ -375,12 +525,14 @@ class BayesianLinearModel:
         return_std: bool = True,
         chunk_rows: int = DEFAULT_CHUNK_ROWS,
     ) -> NDArray[np.floating] | tuple[NDArray[np.floating], NDArray[np.floating]]:
-        """Predictive mean μ = xᵀβ̂ and σ_p = sqrt(σ_l² + xᵀVx) of ln cost; see
-        `Posterior.predict` (X (..., k) float32 or float64)."""
+        """Predictive mean μ = xᵀβ̂ and σ_p = sqrt(σ_l² + xᵀVx) of ln cost (σ_l of the row's
+        group with group noise); see `Posterior.predict` (X (..., k) float32 or float64)."""
         k = self.n_features
         if np.shape(X)[-1:] != (k,):
             raise ValueError(f"need features (..., {k}), got shape {np.shape(X)}")
-        return self.posterior().predict(X, self.sigma_l, return_std, chunk_rows)
+        post = self.posterior()
+        sigma_l = self.sigma_l if post.row_noise is None else 0.0
+        return post.predict(X, sigma_l, return_std, chunk_rows)
 
     def predict_stored(
         self, stored: ArrayLike, scale: ArrayLike, offset: ArrayLike, return_std: bool = True
@@ -394,7 +546,20 @@ class BayesianLinearModel:
         Weights count as copies of an example (see `mollsvc.learning.evidence`).
         """
         st = self.stats
-        return float(log_evidence(st.G, st.b, st.yy, st.n, self.prior_precision(), self.noise_var))
+        a = self.prior_precision()
+        sig = self.group_sigma_l()
+        if sig is None:
+            return float(log_evidence(st.G, st.b, st.yy, st.n, a, self.noise_var))
+        gn = self.group_noise
+        var_g = float(self.sigma_g) ** 2
+        total = 0.0
+        for g, idx in enumerate(gn.blocks):
+            j = gn.indicators[g]
+            G = st.G[np.ix_(idx, idx)]
+            total += float(
+                log_evidence(G, st.b[idx], st.q[j], st.G[j, j], a[idx], sig[g] ** 2 + var_g)
+            )
+        return total
 
     def ml2_sigma_l(self, candidates: ArrayLike | None = None) -> float:
         """Set σ_l to the value maximising the evidence (ML-II), σ_g and α held fixed.
@@ -407,25 +572,8 @@ class BayesianLinearModel:
         if st.n <= 0:
             raise ValueError("ML-II needs learned examples; there are none")
         profile = EvidenceProfile(st.G, st.b, st.yy, st.n, self.prior_precision())
-        var_g = float(self.sigma_g) ** 2
-        grid = np.geomspace(1e-3, 10.0, 121) if candidates is None else candidates
-        grid = np.asarray(grid, dtype=np.float64).reshape(-1)
-        if grid.size == 0 or not np.all(np.isfinite(grid) & (grid >= 0)):
-            raise ValueError("sigma_l candidates must be finite and >= 0")
-        i = int(np.argmax(profile(grid**2 + var_g)))
-        best = float(grid[i])
-        if candidates is None:
-            lo, hi = np.log(grid[max(i - 1, 0)]), np.log(grid[min(i + 1, grid.size - 1)])
-            res = scipy.optimize.minimize_scalar(
-                lambda t: -float(profile(np.exp(2.0 * t) + var_g)),
-                bounds=(lo, hi),
-                method="bounded",
-                options={"xatol": 1e-7},
-            )
-            if -res.fun >= profile(best**2 + var_g):
-                best = float(np.exp(res.x))
-        self.sigma_l = best
-        return best
+        self.sigma_l = best_sigma_l(profile, float(self.sigma_g) ** 2, candidates)
+        return self.sigma_l
 
     def to_arrays(self) -> dict[str, Array]:
         """Hyperparameters and statistics as a dict of float64 arrays (exact round trip)."""

@@ -20,8 +20,9 @@ from functools import cached_property
 import numpy as np
 from numpy.typing import NDArray
 
+from mollsvc.features.featureset import CONSTANT_BAND, MEMBERSHIP_PREFIX
+
 LEARNERS = ("seed", "experts", "pooled")
-CLUSTER_PREFIX = "gmm_"
 
 
 @dataclass(frozen=True)
@@ -38,7 +39,7 @@ class FeatureMap:
             raise ValueError(f"learner must be one of {LEARNERS}, got {self.learner!r}")
         if self.learner != "seed" and not len(self.clusters):
             raise ValueError(
-                f"the {self.learner} learner needs mixture membership bands ({CLUSTER_PREFIX}*) "
+                f"the {self.learner} learner needs mixture membership bands ({MEMBERSHIP_PREFIX}*) "
                 "among the features used"
             )
 
@@ -58,7 +59,7 @@ class FeatureMap:
     def clusters(self) -> NDArray[np.int64]:
         """Columns (c,) of the used bands that are mixture memberships."""
         return np.array(
-            [i for i, n in enumerate(self.names) if n.startswith(CLUSTER_PREFIX)], np.int64
+            [i for i, n in enumerate(self.names) if n.startswith(MEMBERSHIP_PREFIX)], np.int64
         )
 
     @property
@@ -75,6 +76,17 @@ class FeatureMap:
         parts = [self.names[j] for j in self.clusters]
         experts = [f"{n}@{p}" for n in self.names for p in parts]
         return experts if self.learner == "experts" else list(self.names) + experts
+
+    def noise_groups(self) -> tuple[NDArray[np.int64], NDArray[np.int64]] | None:
+        """For the experts learner with the constant band among the used ones: each weight's
+        component (k·c,) and the weight of each component's constant (c,) — the groups of a
+        noise per component (`mollsvc.learning.blr.GroupNoise`). None otherwise (the seed
+        and pooled learners, whose examples are not split by component)."""
+        if self.learner != "experts" or CONSTANT_BAND not in self.names:
+            return None
+        c = len(self.clusters)
+        members = np.tile(np.arange(c, dtype=np.int64), len(self.bands))
+        return members, self.names.index(CONSTANT_BAND) * c + np.arange(c, dtype=np.int64)
 
     def __call__(self, stack_rows: NDArray) -> NDArray:
         """Stack rows (m, K) (every band of the stack) → what the weights multiply

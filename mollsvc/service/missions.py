@@ -28,6 +28,7 @@ from mollsvc.learning import (
     ARDResult,
     BayesianLinearModel,
     FeatureMap,
+    GroupNoise,
     Posterior,
     SufficientStats,
     ard,
@@ -66,7 +67,12 @@ class Hyperparameters:
     features: the names of the feature-set bands the model uses (None: all of them);
     learner: what its weights multiply, one of `mollsvc.learning.LEARNERS` ("seed": the
     bands themselves; "experts": one linear model per mixture component; "pooled": a shared
-    linear model plus a deviation per component).
+    linear model plus a deviation per component);
+    component_noise: with the experts learner, each component's σ_l is fitted to its own
+    examples (`mollsvc.learning.blr.GroupNoise`), sigma_l being the prior's mode and
+    noise_prior_n (examples) its weight, so a component whose labels its features do not
+    explain predicts with a wide σ_p instead of a confident mean; the other learners (and an
+    experts model without the constant band) have the one sigma_l.
     """
 
     alpha: float | list[float] = 0.1
@@ -77,6 +83,8 @@ class Hyperparameters:
     confidence_sigma: float = 1.0
     features: list[str] | None = None
     learner: str = "seed"
+    component_noise: bool = True
+    noise_prior_n: float = 20.0
 
     def __post_init__(self) -> None:
         alphas = np.atleast_1d(np.asarray(self.alpha, np.float64))
@@ -88,13 +96,15 @@ class Hyperparameters:
             "range_bucket_m": math.isfinite(self.range_bucket_m) and self.range_bucket_m > 0,
             "confidence_sigma": self.confidence_sigma > 0,
             "learner": self.learner in LEARNERS,
+            "noise_prior_n": math.isfinite(self.noise_prior_n) and self.noise_prior_n >= 0,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
             raise InvalidParameters(
                 f"invalid {', '.join(bad)}: alpha must be > 0, sigma_l and sigma_g in "
                 f"[0, {MAX_SIGMA:g}] (not both 0), max_range_m, range_bucket_m and "
-                f"confidence_sigma > 0, learner one of {', '.join(LEARNERS)}"
+                f"confidence_sigma > 0, learner one of {', '.join(LEARNERS)}, "
+                "noise_prior_n finite and >= 0"
             )
         if self.sigma_l == 0 and self.sigma_g == 0:
             raise InvalidParameters("sigma_l and sigma_g cannot both be 0")
@@ -386,10 +396,13 @@ class MissionService:
             rebuilt = self.rebuild_stats(record, txn.all_rows())
             same = _stats_close(record.stats, rebuilt)
             if not same:
-                log.warning(
-                    "mission %s: stored statistics differ from the ledger; rebuilt them",
-                    mission_id,
-                )
+                if np.isnan(record.stats.q).all():  # saved before q existed: complete them
+                    log.info("mission %s: statistics completed from the ledger", mission_id)
+                else:
+                    log.warning(
+                        "mission %s: stored statistics differ from the ledger; rebuilt them",
+                        mission_id,
+                    )
                 txn.save(record.evolve(stats=rebuilt, version=record.version + 1))
         self._verified.add(mission_id)
         self._forget(mission_id)
@@ -549,12 +562,14 @@ class MissionService:
             if cached is not None and cached[0] == record.version:
                 return cached[1]
         hyper = self.hyper(record)
+        groups = self.feature_map(record).noise_groups() if hyper.component_noise else None
         model = BayesianLinearModel(
             record.stats.k,
             alpha=np.asarray(hyper.alpha) if isinstance(hyper.alpha, list) else hyper.alpha,
             sigma_l=hyper.sigma_l,
             sigma_g=hyper.sigma_g,
             stats=record.stats,
+            group_noise=None if groups is None else GroupNoise(*groups, hyper.noise_prior_n),
         )
         model.posterior()
         with self._lock:
@@ -645,6 +660,7 @@ class MissionService:
             "samples_received": record.n_samples,
             "examples": round(record.stats.n),
             "log_evidence": model.log_evidence() if record.stats.n > 0 else 0.0,
+            "component_sigma_l": _listed(model.group_sigma_l()),
             "weights": dict(zip(self.feature_names(record), post.mean.tolist(), strict=True)),
             "created_at": record.created_at,
             "updated_at": record.updated_at,
@@ -678,6 +694,7 @@ class MissionService:
                 "confidence_sigma": np.float64(self.hyper(record).confidence_sigma),
                 "bands": fmap.bands,
                 "learner": np.int64(LEARNERS.index(fmap.learner)),
+                **({} if post.row_noise is None else {"row_noise": post.row_noise}),
             },
         )
         return snapshot_id
@@ -691,7 +708,8 @@ class MissionService:
                 f"snapshot {snapshot_id} uses feature set {meta['featureset_id']}; scene "
                 f"{scene_name!r} has {', '.join(self._scene_featuresets(scene)) or 'none'}"
             )
-        model = FrozenModel(Posterior(arrays["mean"], arrays["chol"]), float(arrays["sigma_l"]))
+        posterior = Posterior(arrays["mean"], arrays["chol"], arrays.get("row_noise"))
+        model = FrozenModel(posterior, float(arrays["sigma_l"]))
         stack = self.featuresets.load(meta["featureset_id"]).names
         fmap = FeatureMap(
             tuple(stack),
@@ -711,10 +729,12 @@ class MissionService:
 
 
 class FrozenModel:
-    """A snapshot's posterior and σ_l: predicts like a mission's model, learns nothing."""
+    """A snapshot's posterior and σ_l: predicts like a mission's model, learns nothing.
+    A posterior with a noise per row (per component) has it in place of σ_l."""
 
     def __init__(self, posterior: Posterior, sigma_l: float) -> None:
-        self.posterior, self.sigma_l = posterior, sigma_l
+        self.posterior = posterior
+        self.sigma_l = sigma_l if posterior.row_noise is None else 0.0
 
     def predict(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.posterior.predict(X, self.sigma_l)
@@ -793,6 +813,10 @@ def _rows_features(cells: np.ndarray, X: np.ndarray, rows: CellExamples) -> np.n
     return X[order[at]]
 
 
+def _listed(values: np.ndarray | None) -> list[float] | None:
+    return None if values is None else [float(v) for v in values]
+
+
 def _same_features(a: MissionRecord, b: MissionRecord) -> bool:
     """Whether two states of a mission read the same features for a cell."""
     return (a.featureset_id, a.offset_x, a.offset_y, a.params) == (
@@ -813,6 +837,7 @@ def _stats_close(a: SufficientStats, b: SufficientStats) -> bool:
     return bool(
         np.allclose(a.G, b.G, rtol=STATS_RTOL, atol=STATS_RTOL * scale)
         and np.allclose(a.b, b.b, rtol=STATS_RTOL, atol=STATS_RTOL * scale)
+        and np.allclose(a.q, b.q, rtol=STATS_RTOL, atol=STATS_RTOL * scale)
         and math.isclose(a.yy, b.yy, rel_tol=STATS_RTOL, abs_tol=STATS_RTOL * scale)
         and math.isclose(a.n, b.n, rel_tol=STATS_RTOL, abs_tol=STATS_RTOL)
     )
