@@ -22,7 +22,9 @@ from api.app import create_app
 from api.cli import check_bind
 from api.settings import Settings
 from mollsvc.cli import UsageError
+from mollsvc.learning import LEARNERS
 from mollsvc.sample import sample_scene
+from mollsvc.service.missions import Hyperparameters
 from mollsvc.sim.courses import draw_courses
 from mollsvc.sim.table1 import format_table, plot_course, run_table1, summary, write_report
 from mollsvc.sim.transport import HttpClient
@@ -89,7 +91,7 @@ def run_demo(args: argparse.Namespace) -> int:
     missions: list[str] = []
 
     def new_client(course, learner: str | None) -> HttpClient:
-        mission = service.create_mission(scene).id
+        mission = service.create_mission(scene, Hyperparameters(learner=args.learner)).id
         missions.append(mission)
         print(f"  course {course.index}: MOLL mission {mission} (watch it at {viewer})")
         return HttpClient(server.base, mission, world.grid, token)
@@ -138,5 +140,12 @@ def add_demo_command(commands: argparse._SubParsersAction, common: argparse.Argu
     p.add_argument("--seed", type=int, default=0, help="course seed (default 0)")
     p.add_argument("--min-distance", type=float, default=120.0, help="course length ≥ (m)")
     p.add_argument("--max-distance", type=float, default=220.0, help="course length ≤ (m)")
+    p.add_argument(
+        "--learner",
+        choices=LEARNERS,
+        default="experts",
+        help="MOLL's learner (default experts: one model per mixture component, each with "
+        "its own noise)",
+    )
     p.add_argument("--exit", action="store_true", help="stop when the drives are done")
     p.set_defaults(func=run_demo)

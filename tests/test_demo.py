@@ -9,6 +9,7 @@ import socket
 from PIL import Image
 
 from api.cli import main
+from mollsvc.service.missions import MissionService
 
 
 def free_port() -> int:
@@ -33,3 +34,9 @@ def test_demo_runs_end_to_end_and_reports_the_comparison(tmp_path, capsys):
     assert course["moll"]["time_s"] > 0 and report["missions"]
     with Image.open(tmp_path / "demo" / "course-0.png") as image:
         assert image.size[0] > 300
+    # MOLL drove the experts learner, with a noise fitted per mixture component
+    service = MissionService.open(str(tmp_path), None, 64 << 20)
+    (mission,) = report["missions"]
+    summary = service.summary(mission)
+    assert summary["hyperparameters"]["learner"] == "experts"
+    assert len(summary["component_sigma_l"]) == 6
