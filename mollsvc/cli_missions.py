@@ -61,6 +61,9 @@ def _cmd_info(args: argparse.Namespace) -> int:
     )
     print(f"  hyperparams   {json.dumps(summary['hyperparameters'])}")
     print(f"  log evidence  {summary['log_evidence']:.2f}")
+    if summary["component_sigma_l"] is not None:
+        sigmas = ", ".join(f"{v:.2f}" for v in summary["component_sigma_l"])
+        print(f"  σ_l per mixture component  {sigmas}")
     return 0
 
 

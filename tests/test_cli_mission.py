@@ -131,7 +131,14 @@ def test_create_prints_an_id_and_info_reports_the_mission(capsys, data):
     summary = info(capsys, data_dir, mission_id)
     assert summary["id"] == mission_id and summary["scene"] == scene.name
     assert summary["feature_set"] == scene.manifest["default_feature_set"]
-    assert summary["hyperparameters"] == {**HYPER_DICT, "features": None, "learner": "seed"}
+    assert summary["hyperparameters"] == {
+        **HYPER_DICT,
+        "features": None,
+        "learner": "seed",
+        "component_noise": True,
+        "noise_prior_n": 20.0,
+    }
+    assert summary["component_sigma_l"] is None  # the seed learner has the one sigma_l
     assert (summary["model_version"], summary["examples"], summary["batches"]) == (0, 0, 0)
     code, out, _ = run(capsys, "mission", "info", mission_id, "--data-dir", data_dir)
     assert code == 0 and mission_id in out and "model version 0" in out
