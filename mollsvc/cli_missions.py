@@ -15,6 +15,7 @@ from rasterio.windows import Window
 from tqdm import tqdm
 
 from mollsvc.errors import InvalidSamples
+from mollsvc.learning import LEARNERS
 from mollsvc.service.missions import Hyperparameters, MissionService, SampleBatch
 from mollsvc.service.predictions import write_prediction_tif
 from tiles.grid import transform_xy
@@ -39,6 +40,8 @@ def _cmd_create(args: argparse.Namespace) -> int:
         confidence_sigma=args.confidence_sigma
         if args.confidence_sigma is not None
         else defaults.confidence_sigma,
+        learner=args.learner or defaults.learner,
+        component_noise=not args.shared_noise,
     )
     record = _service(args).create_mission(args.scene, hyper, args.feature_set)
     print(json.dumps({"id": record.id}) if args.json else record.id)
@@ -196,6 +199,16 @@ def add_mission_commands(
     p.add_argument("--max-range", type=float, help="ignore estimates farther than this (m)")
     p.add_argument("--range-bucket", type=float, help="ranges within this bucket are equal (m)")
     p.add_argument("--confidence-sigma", type=float, help="σ_p below this is confident")
+    p.add_argument(
+        "--learner",
+        choices=LEARNERS,
+        help="what the weights multiply (default seed; experts: one model per mixture component)",
+    )
+    p.add_argument(
+        "--shared-noise",
+        action="store_true",
+        help="experts: one σ_l for every component (default: each component's own)",
+    )
     p.set_defaults(func=_cmd_create)
     p = sub.add_parser("info", parents=[common], help="model version, examples, evidence")
     p.add_argument("mission")

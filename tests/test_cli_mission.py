@@ -415,3 +415,24 @@ def test_two_different_logs_with_the_same_file_name_are_both_learned(capsys, dat
     expected = reference_examples(grid, both, 10.0, 0.8)
     stats = MissionService.open(data_dir).missions.get(mission_id).stats
     assert_stats_close(stats, reference_from_ledger(features, expected), DECODE_RTOL)
+
+
+def test_an_experts_mission_reports_its_noise_per_mixture_component(capsys, data, tmp_path):
+    """`mission create --learner experts` fits a σ_l per component; `info` shows them, the
+    same as the service's own model of the mission."""
+    data_dir, _, grid, _ = data
+    code, out, err = run(
+        capsys, "mission", "create", "--scene", "cli-dubai", "--learner", "experts",
+        "--data-dir", data_dir,
+    )  # fmt: skip
+    assert code == 0, err
+    mission_id = out.strip()
+    ingest(capsys, data_dir, mission_id, write_csv(tmp_path / "s.csv", sample_log(grid, 800, 7)))
+    summary = info(capsys, data_dir, mission_id)
+    assert summary["hyperparameters"]["learner"] == "experts"
+    service = MissionService.open(data_dir)
+    expected = service.model(service.mission(mission_id)).group_sigma_l()
+    np.testing.assert_allclose(summary["component_sigma_l"], expected)
+    code, out, _ = run(capsys, "mission", "info", mission_id, "--data-dir", data_dir)
+    assert code == 0 and "σ_l per mixture component" in out
+    assert f"{expected[0]:.2f}" in out
