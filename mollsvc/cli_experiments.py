@@ -215,6 +215,7 @@ def _cmd_table1(args: argparse.Namespace) -> int:
         "replan_hysteresis": params.replan_hysteresis,
         "prior_cap": params.prior_cap,
         "component_noise": not args.shared_noise,
+        "confidence_sigma": (_hyper(args, args.learner) or Hyperparameters()).confidence_sigma,
         **summary(results, courses),
     }
     out = _out(args)
@@ -271,6 +272,7 @@ def _cmd_learning_curve(args: argparse.Namespace) -> int:
     report.update(
         learner=args.learner,
         component_noise=not args.shared_noise,
+        confidence_sigma=(_hyper(args, args.learner) or Hyperparameters()).confidence_sigma,
         mission=mission,
         times_s=curve.times_s,
         moll_mae=curve.moll_mae,
@@ -502,9 +504,15 @@ def _hyper(args: argparse.Namespace, learner: str | None) -> Hyperparameters | N
     """A MOLL mission's hyperparameters: the service's defaults, with `learner` and the
     noise option if the experiment has them (None: all defaults)."""
     shared = getattr(args, "shared_noise", False)
-    if not learner and not shared:
+    confidence = getattr(args, "confidence_sigma", None)
+    if not learner and not shared and confidence is None:
         return None
-    return Hyperparameters(learner=learner or "seed", component_noise=not shared)
+    defaults = Hyperparameters()
+    return Hyperparameters(
+        learner=learner or defaults.learner,
+        component_noise=not shared,
+        confidence_sigma=defaults.confidence_sigma if confidence is None else confidence,
+    )
 
 
 def _learner_option(p: argparse.ArgumentParser) -> None:
@@ -521,6 +529,12 @@ def _learner_option(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="one σ_l for every mixture component (default: the experts learner fits each "
         "component's own)",
+    )
+    p.add_argument(
+        "--confidence-sigma",
+        type=float,
+        help="MOLL's prior is used where σ_p is below this (ln cost; default the service's, "
+        f"{Hyperparameters().confidence_sigma:g})",
     )
 
 
