@@ -389,6 +389,8 @@ def test_an_experts_mission_predicts_the_closed_form_posterior_of_per_component_
     np.testing.assert_allclose(pred.mu.reshape(-1)[valid], mu, rtol=1e-5, atol=MU_ATOL)
     np.testing.assert_allclose(pred.sigma.reshape(-1)[valid], sigma, rtol=1e-5, atol=1e-5)
     assert len(service.summary(mission)["weights"]) == k * c
+    frozen = service.predict_snapshot(service.snapshot(mission), scene.name, window)
+    np.testing.assert_allclose(frozen.sigma, pred.sigma, rtol=1e-6)  # keeps the noise it had
     if component_noise:  # statistics saved before q existed are completed on first open
         with service.missions.transaction(mission) as txn:
             arrays = txn.record.stats.to_arrays()
