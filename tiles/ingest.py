@@ -45,7 +45,9 @@ from tiles.store import (
 IMAGE_KINDS = ("image", "bw")
 ELEVATION_KINDS = ("dem", "dsm", "dtm")
 KINDS = IMAGE_KINDS + ELEVATION_KINDS
-COLOUR_BANDS = ("red", "green", "blue", "nir")
+NIR_BAND = "nir"
+"""Name of colour imagery's 4th band (near-infrared, e.g. NAIP's)."""
+COLOUR_BANDS = ("red", "green", "blue", NIR_BAND)
 
 Progress = Callable[[float, str], None]
 

@@ -1,6 +1,7 @@
 """Colour and intensity features of overhead imagery.
 
-Inputs are float32 arrays in [0, 1]: RGB shaped (3, rows, cols), intensity (rows, cols).
+Inputs are float32 arrays in [0, 1]: RGB shaped (3, rows, cols), intensity and near-infrared
+(rows, cols).
 """
 
 from __future__ import annotations
@@ -24,6 +25,17 @@ def hsv_features(rgb: np.ndarray) -> dict[str, np.ndarray]:
     hue, saturation, value = cv2.split(cv2.cvtColor(_interleaved(rgb), cv2.COLOR_RGB2HSV))
     hue_cos, hue_sin = cv2.polarToCart(None, hue, angleInDegrees=True)
     return {"hue_sin": hue_sin, "hue_cos": hue_cos, "saturation": saturation, "value": value}
+
+
+def ndvi(red: np.ndarray, nir: np.ndarray) -> np.ndarray:
+    """Normalised difference vegetation index (NIR − R) / (NIR + R) of (rows, cols) float32
+    reflectances in [0, 1] → (rows, cols) float32 in [-1, 1]; 0 where both are 0."""
+    red = red.astype(np.float32, copy=False)
+    nir = nir.astype(np.float32, copy=False)
+    total = nir + red
+    out = np.zeros_like(total)
+    np.divide(nir - red, total, out=out, where=total > 0)
+    return out
 
 
 def grey_intensity(rgb: np.ndarray) -> np.ndarray:

@@ -64,7 +64,8 @@ class FeatureParams:
 class FeatureSet:
     """Versioned, serialisable feature definition.
 
-    `inputs`: the scene layers it needs (e.g. ("image",) or ("image", "dsm", "dtm"));
+    `inputs`: the scene inputs it needs (e.g. ("image",), ("image", "nir") for 4-band
+    imagery, or ("image", "dsm", "dtm"));
     `raw_names`, `low`, `high`: raw features and the values mapped to -1 and 1;
     `mixture`: fitted on the rescaled raw features. `names` lists the stored bands:
     raw features, then mixture memberships gmm_0…, then the constant `const`.

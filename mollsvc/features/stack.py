@@ -1,7 +1,8 @@
 """The overhead feature stack of one block of a scene (pure arrays; no I/O).
 
 Raw features (on the scene grid, float32):
-- colour imagery: hue_sin, hue_cos, saturation, value;
+- colour imagery: hue_sin, hue_cos, saturation, value; with a near-infrared band (4-band
+  imagery such as NAIP: input "nir") also ndvi;
 - B&W imagery: intensity;
 - texture of the intensity (B&W if given, else luma of the colour): gabor (max response
   over the bank), mean_<w>m and std_<w>m over a w-metre window;
@@ -16,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mollsvc.features.colour import grey_intensity, hsv_features
+from mollsvc.features.colour import grey_intensity, hsv_features, ndvi
 from mollsvc.features.elevation import height_above_ground, roughness, slope_degrees
 from mollsvc.features.featureset import FeatureParams, FeatureSet
 from mollsvc.features.texture import gabor_max_response, window_mean_std
@@ -26,12 +27,14 @@ from mollsvc.features.texture import gabor_max_response, window_mean_std
 class BlockInputs:
     """One block's input layers on the scene grid (all (rows, cols) unless stated).
 
-    rgb (3, rows, cols) float32 in [0, 1]; bw float32 in [0, 1]; dem/dsm/dtm float32 metres
-    with gaps already filled; valid bool — where every input has data.
+    rgb (3, rows, cols) float32 in [0, 1]; nir (the colour imagery's near-infrared band)
+    and bw float32 in [0, 1]; dem/dsm/dtm float32 metres with gaps already filled; valid
+    bool — where every input has data.
     """
 
     valid: np.ndarray
     rgb: np.ndarray | None = None
+    nir: np.ndarray | None = None
     bw: np.ndarray | None = None
     dem: np.ndarray | None = None
     dsm: np.ndarray | None = None
@@ -44,6 +47,8 @@ def raw_feature_names(inputs: tuple[str, ...], params: FeatureParams) -> tuple[s
     names: list[str] = []
     if "image" in inputs:
         names += ["hue_sin", "hue_cos", "saturation", "value"]
+    if "nir" in inputs:
+        names.append("ndvi")
     if "bw" in inputs:
         names.append("intensity")
     names += ["gabor", f"mean_{window}", f"std_{window}"]
@@ -60,6 +65,8 @@ def raw_features(block: BlockInputs, params: FeatureParams, resolution_m: float)
     out: list[np.ndarray] = []
     if block.rgb is not None:
         out += list(hsv_features(block.rgb[:3]).values())
+    if block.nir is not None:
+        out.append(ndvi(block.rgb[0], block.nir))
     if block.bw is not None:
         intensity = block.bw
         out.append(intensity)

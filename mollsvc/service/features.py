@@ -38,6 +38,7 @@ from mollsvc.features.mixture import one_blas_thread
 from mollsvc.features.texture import load_kernels
 from tiles.cog import COG_BLOCK, CogWriter
 from tiles.errors import InvalidInput
+from tiles.ingest import NIR_BAND
 from tiles.memory import retain_freed_memory
 from tiles.store import Layer, Scene
 
@@ -68,8 +69,12 @@ def feature_layer_name(featureset_id: str) -> str:
 
 
 def scene_inputs(scene: Scene) -> tuple[str, ...]:
-    """The input layers of a scene that features are computed from."""
-    return tuple(k for k in INPUT_LAYERS if k in scene.layers)
+    """The inputs of a scene that features are computed from: its input layers, and "nir"
+    after "image" when the colour imagery has a near-infrared band."""
+    inputs = [k for k in INPUT_LAYERS if k in scene.layers]
+    if "image" in inputs and NIR_BAND in scene.layers["image"].bands:
+        inputs.insert(inputs.index("image") + 1, "nir")
+    return tuple(inputs)
 
 
 def read_reflected(scene: Scene, layer: str, window: Window) -> np.ma.MaskedArray:
@@ -97,11 +102,15 @@ def read_block_inputs(scene: Scene, window: Window, inputs: tuple[str, ...]) -> 
     layers: dict[str, np.ndarray] = {}
     valid = np.ones((int(window.height), int(window.width)), bool)
     for name in inputs:
+        if name == "nir":  # a band of the image layer, read with it
+            continue
         block = read_reflected(scene, name, window)
         valid &= ~np.ma.getmaskarray(block).any(axis=0)
         data = np.ma.getdata(block)
         if name == "image":
             layers["rgb"] = to_unit_float(data[:3])
+            if "nir" in inputs:
+                layers["nir"] = to_unit_float(data[scene.layers["image"].bands.index(NIR_BAND)])
         elif name == "bw":
             layers["bw"] = to_unit_float(data[0])
         else:
@@ -245,8 +254,9 @@ def compute_features(
 
     Returns the layer, recorded in the scene manifest as `features-<featureset id>`.
     """
-    missing = [k for k in featureset.inputs if k not in scene.layers]
-    if missing or set(scene_inputs(scene)) - set(featureset.inputs):
+    have = scene_inputs(scene)
+    missing = [k for k in featureset.inputs if k not in have]
+    if missing or set(have) - set(featureset.inputs):
         raise InvalidInput(
             f"feature set {featureset.id} needs layers {', '.join(featureset.inputs)}; "
             f"scene {scene.name!r} has {', '.join(scene_inputs(scene))}"
