@@ -11,7 +11,7 @@ from rasterio.crs import CRS
 from rasterio.enums import Resampling
 from rasterio.windows import Window
 
-from mollsvc.features import FeatureParams
+from mollsvc.features import BlockInputs, FeatureParams, feature_stack, raw_features
 from mollsvc.service.features import FEATURE_SCALE, feature_layer_name, scene_inputs
 from mollsvc.service.scenes import FeatureSetRegistry, ingest
 from tiles.ingest import AssignedGeoref, InputRaster
@@ -59,3 +59,38 @@ def test_four_band_imagery_has_an_ndvi_feature_by_its_formula(naip_scene):
     np.testing.assert_allclose(got, expected, atol=FEATURE_SCALE / 2 + 1e-6)
     # vegetation and bare ground differ: the band carries information, not a constant
     assert np.std(got) > 0.2
+
+
+def test_a_colour_feature_set_without_nir_applies_to_four_band_imagery(naip_scene, shared_data):
+    """A feature set fitted on RGB imagery gives a 4-band scene features in its own space:
+    the NIR band is not read, and the stack equals the one computed from the RGB bands."""
+    store, _, source = naip_scene
+    grid = AssignedGeoref(CRS.from_epsg(32617), 1.0, (500000.0, 4100000.0))
+    rgb = ingest(
+        store,
+        "dubai-rgb",
+        [InputRaster("image", shared_data / "dubai" / "tile_2" / "images" / "image_part_001.jpg")],
+        assigned=AssignedGeoref(CRS.from_epsg(32640), 0.5, (300000.0, 2700000.0)),
+        params=FeatureParams(mixture_samples=4000),
+    )
+    featureset = FeatureSetRegistry(store.data_dir).load(rgb.manifest["default_feature_set"])
+    assert featureset.inputs == ("image",) and "ndvi" not in featureset.names
+    applied = ingest(
+        store,
+        "naip-in-rgb-space",
+        [InputRaster("image", source)],
+        assigned=grid,
+        resampling=Resampling.nearest,
+        featureset=featureset,
+    )
+    window = Window(0, 0, applied.grid.width, applied.grid.height)
+    stored = applied.reader(feature_layer_name(featureset.id)).read_values(window)
+    assert stored.shape[0] == len(featureset.names)
+    image = applied.reader("image").read(window)
+    rgb_only = np.ma.getdata(image)[:3].astype(np.float32) / np.float32(255.0)
+    halo = featureset.params.halo_px(1.0)
+    padded = np.pad(rgb_only, ((0, 0), (halo, halo), (halo, halo)), mode="reflect")
+    valid = np.ones(padded.shape[1:], bool)
+    raw = raw_features(BlockInputs(valid=valid, rgb=padded), featureset.params, 1.0)
+    reference = feature_stack(np.ascontiguousarray(raw[:, halo:-halo, halo:-halo]), featureset)
+    np.testing.assert_allclose(np.ma.getdata(stored), reference, atol=FEATURE_SCALE / 2 + 1e-5)

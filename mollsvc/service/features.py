@@ -252,11 +252,12 @@ def compute_features(
 ) -> Layer:
     """Compute and store `featureset`'s stack for `scene` (int8, value = stored / 127).
 
-    Returns the layer, recorded in the scene manifest as `features-<featureset id>`.
+    Returns the layer, recorded in the scene manifest as `features-<featureset id>`. A set
+    without "nir" applies to 4-band imagery too (its NIR band is then not read).
     """
     have = scene_inputs(scene)
     missing = [k for k in featureset.inputs if k not in have]
-    if missing or set(have) - set(featureset.inputs):
+    if missing or set(have) - set(featureset.inputs) - {"nir"}:
         raise InvalidInput(
             f"feature set {featureset.id} needs layers {', '.join(featureset.inputs)}; "
             f"scene {scene.name!r} has {', '.join(scene_inputs(scene))}"
