@@ -214,8 +214,7 @@ def _cmd_table1(args: argparse.Namespace) -> int:
         "objective": args.objective,
         "replan_hysteresis": params.replan_hysteresis,
         "prior_cap": params.prior_cap,
-        "component_noise": not args.shared_noise,
-        "confidence_sigma": (_hyper(args, args.learner) or Hyperparameters()).confidence_sigma,
+        **_noise_report(args),
         **summary(results, courses),
     }
     out = _out(args)
@@ -271,8 +270,7 @@ def _cmd_learning_curve(args: argparse.Namespace) -> int:
     curve, mission = _drive_moll(args, service, name, world, args.every, args.learner, maps)
     report.update(
         learner=args.learner,
-        component_noise=not args.shared_noise,
-        confidence_sigma=(_hyper(args, args.learner) or Hyperparameters()).confidence_sigma,
+        **_noise_report(args),
         mission=mission,
         times_s=curve.times_s,
         moll_mae=curve.moll_mae,
@@ -505,14 +503,25 @@ def _hyper(args: argparse.Namespace, learner: str | None) -> Hyperparameters | N
     noise option if the experiment has them (None: all defaults)."""
     shared = getattr(args, "shared_noise", False)
     confidence = getattr(args, "confidence_sigma", None)
-    if not learner and not shared and confidence is None:
+    prior_sigma = getattr(args, "noise_prior_sigma_l", None)
+    prior_n = getattr(args, "noise_prior_n", None)
+    if not (learner or shared) and confidence is prior_sigma is prior_n is None:
         return None
     defaults = Hyperparameters()
     return Hyperparameters(
         learner=learner or defaults.learner,
         component_noise=not shared,
         confidence_sigma=defaults.confidence_sigma if confidence is None else confidence,
+        noise_prior_sigma_l=defaults.noise_prior_sigma_l if prior_sigma is None else prior_sigma,
+        noise_prior_n=defaults.noise_prior_n if prior_n is None else prior_n,
     )
+
+
+def _noise_report(args: argparse.Namespace) -> dict:
+    """The MOLL mission's noise and confidence settings, for an experiment's report."""
+    hyper = _hyper(args, args.learner) or Hyperparameters()
+    keys = ("component_noise", "noise_prior_n", "noise_prior_sigma_l", "confidence_sigma")
+    return {k: getattr(hyper, k) for k in keys}
 
 
 def _learner_option(p: argparse.ArgumentParser) -> None:
@@ -529,6 +538,16 @@ def _learner_option(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="one σ_l for every mixture component (default: the experts learner fits each "
         "component's own)",
+    )
+    p.add_argument(
+        "--noise-prior-n",
+        type=float,
+        help="experts: how many examples the prior on each component's σ_l is worth",
+    )
+    p.add_argument(
+        "--noise-prior-sigma-l",
+        type=float,
+        help="experts: the mode of each component's σ_l before its examples (default σ_l)",
     )
     p.add_argument(
         "--confidence-sigma",

@@ -137,6 +137,7 @@ def test_create_prints_an_id_and_info_reports_the_mission(capsys, data):
         "learner": "seed",
         "component_noise": True,
         "noise_prior_n": 20.0,
+        "noise_prior_sigma_l": None,
     }
     assert summary["component_sigma_l"] is None  # the seed learner has the one sigma_l
     assert (summary["model_version"], summary["examples"], summary["batches"]) == (0, 0, 0)

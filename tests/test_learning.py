@@ -472,10 +472,12 @@ def _three_noisy_components(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarr
     return stack, y, comp, fmap
 
 
-def test_group_noise_gives_each_component_the_sigma_its_evidence_and_prior_choose():
+@pytest.mark.parametrize("prior_sigma_l", [None, 1.3])
+def test_group_noise_gives_each_component_the_sigma_its_evidence_and_prior_choose(prior_sigma_l):
     """Reference per component: the dense evidence log N(y | 0, s²I + X A⁻¹ Xᵀ) of its rows
-    plus the prior -½ν(log s² + s0²/s²), maximised by scipy over σ_l; then one regression per
-    component with that σ_l. The grouped model's σ_l, posterior, σ_p and evidence match."""
+    plus the prior -½ν(log s² + s0²/s²) (s0² = mode² + σ_g², the mode σ_l or prior_sigma_l),
+    maximised by scipy over σ_l; then one regression per component with that σ_l. The
+    grouped model's σ_l, posterior, σ_p and evidence match."""
     stack, y, comp, fmap = _three_noisy_components(21)
     alpha, sigma_l, sigma_g, nu = 0.4, 0.7, 0.2, 15.0
     members, indicators = fmap.noise_groups()
@@ -484,11 +486,11 @@ def test_group_noise_gives_each_component_the_sigma_its_evidence_and_prior_choos
         alpha=alpha,
         sigma_l=sigma_l,
         sigma_g=sigma_g,
-        group_noise=GroupNoise(members, indicators, prior_n=nu),
+        group_noise=GroupNoise(members, indicators, prior_n=nu, prior_sigma_l=prior_sigma_l),
     )
     model.learn(fmap(stack), y)
     np.testing.assert_allclose(model.stats.q, fmap(stack).T @ y**2, rtol=1e-12)
-    s0 = sigma_l**2 + sigma_g**2
+    s0 = (sigma_l if prior_sigma_l is None else prior_sigma_l) ** 2 + sigma_g**2
     mu, sd = model.predict(fmap(stack))
     evidence = 0.0
     fitted = model.group_sigma_l()
@@ -517,7 +519,7 @@ def test_group_noise_gives_each_component_the_sigma_its_evidence_and_prior_choos
         evidence += ref.log_evidence()
     np.testing.assert_allclose(model.log_evidence(), evidence, rtol=1e-10)
     # the noisy component is predicted with a wide σ_p, the quiet one narrow
-    assert fitted[0] < 0.3 < 1.5 < fitted[2]
+    assert fitted[0] < 0.4 < 1.5 < fitted[2]
     assert np.median(sd[comp == 2]) > 1.0 > 0.5 > np.median(sd[comp == 0])
 
 
@@ -531,6 +533,9 @@ def test_group_noise_falls_back_to_the_shared_sigma_where_it_cannot_be_fitted():
     model = BayesianLinearModel(fmap.dim, sigma_l=0.6, sigma_g=0.3, group_noise=groups)
     model.learn(fmap(stack[some]), y[some])
     assert model.group_sigma_l()[1] == 0.6
+    model.group_noise = GroupNoise(*fmap.noise_groups(), prior_sigma_l=1.1)
+    assert model.group_sigma_l()[1] == 1.1  # or the prior's own mode, when it has one
+    model.group_noise = groups
     old = model.stats.to_arrays()
     k = fmap.dim
     del old["q"]

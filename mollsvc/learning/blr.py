@@ -319,9 +319,10 @@ class GroupNoise:
     members (k,): the group (0 … g-1) of each weight; indicators (g,): the weight whose
     feature is the group's 0/1 indicator (its constant), so the group's n and Σ y² are
     G[j, j] and q[j]. prior_n: how many examples the prior belief is worth — each group's
-    σ_l maximises its evidence times a prior on s² = σ_l² + σ_g² whose mode is the model's
-    shared s², worth prior_n examples with that squared residual
-    (log p(s²) = -½·prior_n·(log s² + s0²/s²)). A group with no examples keeps the shared σ_l;
+    σ_l maximises its evidence times a prior on s² = σ_l² + σ_g² whose mode is
+    s0² = prior_sigma_l² + σ_g² (prior_sigma_l None: the model's shared σ_l), worth prior_n
+    examples with that squared residual (log p(s²) = -½·prior_n·(log s² + s0²/s²)). A group
+    with no examples keeps prior_sigma_l;
     a group whose labels spread more than its features explain gets a larger one, so its
     predictions are no longer confident.
     """
@@ -329,6 +330,7 @@ class GroupNoise:
     members: NDArray[np.int64]
     indicators: NDArray[np.int64]
     prior_n: float = 20.0
+    prior_sigma_l: float | None = None
 
     def __post_init__(self) -> None:
         members = np.asarray(self.members, np.int64).reshape(-1)
@@ -340,6 +342,10 @@ class GroupNoise:
             raise ValueError("each group's indicator must be one of its own weights")
         if not (math.isfinite(self.prior_n) and self.prior_n >= 0):
             raise ValueError(f"prior_n must be finite and >= 0, got {self.prior_n}")
+        if self.prior_sigma_l is not None and not (
+            math.isfinite(self.prior_sigma_l) and self.prior_sigma_l >= 0
+        ):
+            raise ValueError(f"prior_sigma_l must be finite and >= 0, got {self.prior_sigma_l}")
         object.__setattr__(self, "members", members)
         object.__setattr__(self, "indicators", indicators)
 
@@ -357,8 +363,9 @@ class GroupNoise:
         if not np.isfinite(q).all():
             return None
         var_g = float(sigma_g) ** 2
-        s0 = float(sigma_l) ** 2 + var_g
-        out = np.full(self.indicators.size, float(sigma_l))
+        mode = float(sigma_l if self.prior_sigma_l is None else self.prior_sigma_l)
+        s0 = mode**2 + var_g
+        out = np.full(self.indicators.size, mode)
         for g, idx in enumerate(self.blocks):
             n = float(stats.G[self.indicators[g], self.indicators[g]])
             if n <= 0:

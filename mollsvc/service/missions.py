@@ -70,7 +70,8 @@ class Hyperparameters:
     linear model plus a deviation per component);
     component_noise: with the experts learner, each component's σ_l is fitted to its own
     examples (`mollsvc.learning.blr.GroupNoise`), sigma_l being the prior's mode and
-    noise_prior_n (examples) its weight, so a component whose labels its features do not
+    noise_prior_n (examples) its weight (noise_prior_sigma_l, if set, is the mode instead
+    of sigma_l), so a component whose labels its features do not
     explain predicts with a wide σ_p instead of a confident mean; the other learners (and an
     experts model without the constant band) have the one sigma_l.
     """
@@ -85,6 +86,7 @@ class Hyperparameters:
     learner: str = "seed"
     component_noise: bool = True
     noise_prior_n: float = 20.0
+    noise_prior_sigma_l: float | None = None
 
     def __post_init__(self) -> None:
         alphas = np.atleast_1d(np.asarray(self.alpha, np.float64))
@@ -97,6 +99,8 @@ class Hyperparameters:
             "confidence_sigma": self.confidence_sigma > 0,
             "learner": self.learner in LEARNERS,
             "noise_prior_n": math.isfinite(self.noise_prior_n) and self.noise_prior_n >= 0,
+            "noise_prior_sigma_l": self.noise_prior_sigma_l is None
+            or 0 <= self.noise_prior_sigma_l <= MAX_SIGMA,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
@@ -104,7 +108,7 @@ class Hyperparameters:
                 f"invalid {', '.join(bad)}: alpha must be > 0, sigma_l and sigma_g in "
                 f"[0, {MAX_SIGMA:g}] (not both 0), max_range_m, range_bucket_m and "
                 f"confidence_sigma > 0, learner one of {', '.join(LEARNERS)}, "
-                "noise_prior_n finite and >= 0"
+                f"noise_prior_n finite and >= 0, noise_prior_sigma_l in [0, {MAX_SIGMA:g}]"
             )
         if self.sigma_l == 0 and self.sigma_g == 0:
             raise InvalidParameters("sigma_l and sigma_g cannot both be 0")
@@ -569,7 +573,9 @@ class MissionService:
             sigma_l=hyper.sigma_l,
             sigma_g=hyper.sigma_g,
             stats=record.stats,
-            group_noise=None if groups is None else GroupNoise(*groups, hyper.noise_prior_n),
+            group_noise=None
+            if groups is None
+            else GroupNoise(*groups, hyper.noise_prior_n, hyper.noise_prior_sigma_l),
         )
         model.posterior()
         with self._lock:
