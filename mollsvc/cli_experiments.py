@@ -170,6 +170,7 @@ def _drive_moll(
 def _cmd_table1(args: argparse.Namespace) -> int:
     from mollsvc.cli import UsageError
 
+    _hyper(args, args.learner)  # bad hyperparameters fail here, before any driving
     service = _service(args)
     name, world, image = _scene(args, service)
     try:
@@ -236,6 +237,7 @@ def _cmd_learning_curve(args: argparse.Namespace) -> int:
     from mollsvc.sim import learning_curve as lc
     from mollsvc.sim.world import DEFAULT_CLASS_COSTS
 
+    _hyper(args, args.learner)  # bad hyperparameters fail here, before any driving
     service = _service(args)
     name, world, _ = _scene(args, service)
     fs_id = service.scenes.open(name).manifest["default_feature_set"]

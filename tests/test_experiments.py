@@ -46,6 +46,10 @@ def test_table1_drives_missions_with_the_noise_and_confidence_it_is_given(tmp_pa
     assert sorted(p["learner"] for p in params) == ["experts", "seed"]
     assert all(not p["component_noise"] and p["confidence_sigma"] == 1.5 for p in params)
     assert all((p["noise_prior_n"], p["noise_prior_sigma_l"]) == (500, 0.9) for p in params)
+    # a bad value is refused before anything is driven (or the scene ingested)
+    assert main([*argv, "--data-dir", str(tmp_path / "other"), "--noise-prior-n", "-1"]) == 2
+    assert "noise_prior_n" in capsys.readouterr().err
+    assert not (tmp_path / "other").exists()
 
 
 def test_learning_curve_with_a_hand_trained_baseline_from_another_scene(
