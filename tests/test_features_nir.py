@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import rasterio
+from missions_helpers import dubai_image, ingest_dubai
 from rasterio.crs import CRS
 from rasterio.enums import Resampling
 from rasterio.windows import Window
@@ -15,7 +16,7 @@ from mollsvc.features import BlockInputs, FeatureParams, feature_stack, raw_feat
 from mollsvc.service.features import FEATURE_SCALE, feature_layer_name, scene_inputs
 from mollsvc.service.scenes import FeatureSetRegistry, ingest
 from tiles.ingest import AssignedGeoref, InputRaster
-from tiles.store import SceneStore
+from tiles.store import Scene, SceneStore
 
 PATCH = "chesapeake/patches/wv_1m_2014-m_3708020_sw_17_1-3_naip.tif"
 
@@ -26,16 +27,22 @@ def naip_scene(shared_data, tmp_path_factory):
     if not source.is_file():
         pytest.skip(f"{source} not found")
     store = SceneStore(tmp_path_factory.mktemp("naip-data"))
+    scene = ingest_naip(store, "naip", source, params=FeatureParams(mixture_samples=4000))
+    return store, scene, source
+
+
+def ingest_naip(store: SceneStore, name: str, source, **features) -> Scene:
+    """The NAIP patch on an assigned 1 m UTM 17N grid, cells = source pixels (nearest);
+    `features`: `params` to fit a feature set, or `featureset` to apply one."""
     grid = AssignedGeoref(CRS.from_epsg(32617), 1.0, (500000.0, 4100000.0))
-    scene = ingest(
+    return ingest(
         store,
-        "naip",
+        name,
         [InputRaster("image", source)],
         assigned=grid,
         resampling=Resampling.nearest,
-        params=FeatureParams(mixture_samples=4000),
+        **features,
     )
-    return store, scene, source
 
 
 def test_four_band_imagery_has_an_ndvi_feature_by_its_formula(naip_scene):
@@ -65,24 +72,10 @@ def test_a_colour_feature_set_without_nir_applies_to_four_band_imagery(naip_scen
     """A feature set fitted on RGB imagery gives a 4-band scene features in its own space:
     the NIR band is not read, and the stack equals the one computed from the RGB bands."""
     store, _, source = naip_scene
-    grid = AssignedGeoref(CRS.from_epsg(32617), 1.0, (500000.0, 4100000.0))
-    rgb = ingest(
-        store,
-        "dubai-rgb",
-        [InputRaster("image", shared_data / "dubai" / "tile_2" / "images" / "image_part_001.jpg")],
-        assigned=AssignedGeoref(CRS.from_epsg(32640), 0.5, (300000.0, 2700000.0)),
-        params=FeatureParams(mixture_samples=4000),
-    )
+    rgb = ingest_dubai(store.data_dir, "dubai-rgb", dubai_image(shared_data, 2, 1), (3e5, 2.7e6))
     featureset = FeatureSetRegistry(store.data_dir).load(rgb.manifest["default_feature_set"])
     assert featureset.inputs == ("image",) and "ndvi" not in featureset.names
-    applied = ingest(
-        store,
-        "naip-in-rgb-space",
-        [InputRaster("image", source)],
-        assigned=grid,
-        resampling=Resampling.nearest,
-        featureset=featureset,
-    )
+    applied = ingest_naip(store, "naip-in-rgb-space", source, featureset=featureset)
     window = Window(0, 0, applied.grid.width, applied.grid.height)
     stored = applied.reader(feature_layer_name(featureset.id)).read_values(window)
     assert stored.shape[0] == len(featureset.names)

@@ -445,6 +445,8 @@ class BayesianLinearModel:
             raise ValueError(f"need sigma_l, sigma_g >= 0, not both 0; got {sigma_l}, {sigma_g}")
         self.prior_precision()  # validates alpha
         self._cache: tuple[tuple, Posterior] | None = None
+        # σ_l per group, fitted once per state of the statistics (posterior, evidence, summary)
+        self._sigma_cache: tuple[SufficientStats, tuple, Array | None] | None = None
 
     @property
     def n_features(self) -> int:
@@ -507,9 +509,14 @@ class BayesianLinearModel:
         when the statistics predate q (then sigma_l applies everywhere)."""
         if self.group_noise is None:
             return None
-        return self.group_noise.sigma_l(
-            self.stats, self.prior_precision(), self.sigma_l, self.sigma_g
-        )
+        a = self.prior_precision()
+        key = (self.stats.version, a.tobytes(), self.sigma_l, self.sigma_g, self.group_noise)
+        cached = self._sigma_cache
+        if cached is not None and cached[0] is self.stats and cached[1] == key:
+            return cached[2]
+        sig = self.group_noise.sigma_l(self.stats, a, self.sigma_l, self.sigma_g)
+        self._sigma_cache = (self.stats, key, sig)
+        return sig
 
     def _weight_noise(self, a: Array) -> tuple[Array, Array | None]:
         """Training noise s² per weight (k,) and the posterior's row noise (k,) or None."""
