@@ -22,6 +22,7 @@ from api.app import create_app
 from api.cli import check_bind
 from api.settings import Settings
 from mollsvc.cli import UsageError
+from mollsvc.cli_experiments import EXPERIMENT_CORRELATION_M
 from mollsvc.learning import LEARNERS
 from mollsvc.sample import sample_scene
 from mollsvc.service.missions import Hyperparameters
@@ -61,6 +62,10 @@ class BackgroundServer:
 
 
 def run_demo(args: argparse.Namespace) -> int:
+    hyper = Hyperparameters(  # (bad values fail here, before anything is served)
+        learner=args.learner,
+        correlation_m=0.0 if args.learner == "seed" else args.correlation_m,
+    )
     settings = Settings(
         data_dir=args.data_dir,
         cache_mb=args.cache_mb,
@@ -91,7 +96,7 @@ def run_demo(args: argparse.Namespace) -> int:
     missions: list[str] = []
 
     def new_client(course, learner: str | None) -> HttpClient:
-        mission = service.create_mission(scene, Hyperparameters(learner=args.learner)).id
+        mission = service.create_mission(scene, hyper).id
         missions.append(mission)
         print(f"  course {course.index}: MOLL mission {mission} (watch it at {viewer})")
         return HttpClient(server.base, mission, world.grid, token)
@@ -146,6 +151,13 @@ def add_demo_command(commands: argparse._SubParsersAction, common: argparse.Argu
         default="experts",
         help="MOLL's learner (default experts: one model per mixture component, each with "
         "its own noise)",
+    )
+    p.add_argument(
+        "--correlation-m",
+        type=float,
+        default=EXPERIMENT_CORRELATION_M,
+        help="MOLL's learner (not the seed's): the cells of a square this wide (m) count as "
+        f"one independent example (default {EXPERIMENT_CORRELATION_M:g}; 0: every cell)",
     )
     p.add_argument("--exit", action="store_true", help="stop when the drives are done")
     p.set_defaults(func=run_demo)

@@ -129,6 +129,10 @@ def _out(args: argparse.Namespace) -> Path:
     return out
 
 
+EXPERIMENT_CORRELATION_M = 2.0
+"""The experiments' and the demo's correlation length for MOLL's learner (m): labels of
+cells closer than this are taken as one example's worth (README: measured on three scenes)."""
+
 EXPERIMENT_DRIVE = DriveParams(push_every_s=DriveParams().prior_every_s)
 """In-process experiments send the samples gathered between two prior pulls as one batch
 just before the pull: the model at every pull is the same as with a batch per tick (the
@@ -207,6 +211,7 @@ def _cmd_table1(args: argparse.Namespace) -> int:
         objective=args.objective,
         replan_hysteresis=args.replan_hysteresis,
         prior_cap=args.prior_cap,
+        risk_z=args.risk_z,
     )
     results = run_table1(world, courses, new_client, columns=columns, params=params, log=log)
     report = {
@@ -215,6 +220,7 @@ def _cmd_table1(args: argparse.Namespace) -> int:
         "objective": args.objective,
         "replan_hysteresis": params.replan_hysteresis,
         "prior_cap": params.prior_cap,
+        "risk_z": params.risk_z,
         **_noise_report(args),
         **summary(results, courses),
     }
@@ -507,22 +513,34 @@ def _hyper(args: argparse.Namespace, learner: str | None) -> Hyperparameters | N
     confidence = getattr(args, "confidence_sigma", None)
     prior_sigma = getattr(args, "noise_prior_sigma_l", None)
     prior_n = getattr(args, "noise_prior_n", None)
-    if not (learner or shared) and confidence is prior_sigma is prior_n is None:
+    correlation = getattr(args, "correlation_m", None)
+    if not (learner or shared) and confidence is prior_sigma is prior_n is correlation is None:
         return None
     defaults = Hyperparameters()
+    learner = learner or defaults.learner
     return Hyperparameters(
-        learner=learner or defaults.learner,
+        learner=learner,
         component_noise=not shared,
         confidence_sigma=defaults.confidence_sigma if confidence is None else confidence,
         noise_prior_sigma_l=defaults.noise_prior_sigma_l if prior_sigma is None else prior_sigma,
         noise_prior_n=defaults.noise_prior_n if prior_n is None else prior_n,
+        # the seed learner stays as first proposed: every cell an independent example
+        correlation_m=defaults.correlation_m
+        if correlation is None or learner == "seed"
+        else correlation,
     )
 
 
 def _noise_report(args: argparse.Namespace) -> dict:
     """The MOLL mission's noise and confidence settings, for an experiment's report."""
     hyper = _hyper(args, args.learner) or Hyperparameters()
-    keys = ("component_noise", "noise_prior_n", "noise_prior_sigma_l", "confidence_sigma")
+    keys = (
+        "component_noise",
+        "noise_prior_n",
+        "noise_prior_sigma_l",
+        "confidence_sigma",
+        "correlation_m",
+    )
     return {k: getattr(hyper, k) for k in keys}
 
 
@@ -556,6 +574,13 @@ def _learner_option(p: argparse.ArgumentParser) -> None:
         type=float,
         help="MOLL's prior is used where σ_p is below this (ln cost; default the service's, "
         f"{Hyperparameters().confidence_sigma:g})",
+    )
+    p.add_argument(
+        "--correlation-m",
+        type=float,
+        default=EXPERIMENT_CORRELATION_M,
+        help="MOLL's learner (not the seed's): the cells of a square this wide (m) count as "
+        "one independent example (0: every cell)",
     )
 
 
@@ -615,6 +640,13 @@ def add_experiment_commands(
         type=float,
         default=DriveParams().prior_cap,
         help="the most cost per metre a prior prediction weighs as (impassable included)",
+    )
+    p.add_argument(
+        "--risk-z",
+        type=float,
+        default=DriveParams().risk_z,
+        help="a confident prior cell's passable cost is exp(μ + z·σ_p): z > 0 plans on a "
+        "pessimistic cost",
     )
     _course_options(p)
     p.add_argument("--max-distance", type=float, default=float("inf"), help="course length ≤ (m)")

@@ -42,6 +42,9 @@ def _cmd_create(args: argparse.Namespace) -> int:
         else defaults.confidence_sigma,
         learner=args.learner or defaults.learner,
         component_noise=not args.shared_noise,
+        correlation_m=args.correlation_m
+        if args.correlation_m is not None
+        else defaults.correlation_m,
     )
     record = _service(args).create_mission(args.scene, hyper, args.feature_set)
     print(json.dumps({"id": record.id}) if args.json else record.id)
@@ -58,6 +61,8 @@ def _cmd_info(args: argparse.Namespace) -> int:
         f"  model version {summary['model_version']}, {summary['examples']} examples from "
         f"{summary['samples_received']} samples in {summary['batches']} batches"
     )
+    if summary["independent_examples"] != summary["examples"]:
+        print(f"  counted as    {summary['independent_examples']:g} independent examples")
     print(
         f"  offset        {summary['offset_m'][0]:+.2f} m east, "
         f"{summary['offset_m'][1]:+.2f} m north"
@@ -208,6 +213,12 @@ def add_mission_commands(
         "--shared-noise",
         action="store_true",
         help="experts: one σ_l for every component (default: each component's own)",
+    )
+    p.add_argument(
+        "--correlation-m",
+        type=float,
+        help="labels are correlated over this distance (m): the cells of such a square "
+        "count as one independent example (default 0: every cell)",
     )
     p.set_defaults(func=_cmd_create)
     p = sub.add_parser("info", parents=[common], help="model version, examples, evidence")

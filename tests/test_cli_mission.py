@@ -138,6 +138,7 @@ def test_create_prints_an_id_and_info_reports_the_mission(capsys, data):
         "component_noise": True,
         "noise_prior_n": 20.0,
         "noise_prior_sigma_l": None,
+        "correlation_m": 0.0,
     }
     assert summary["component_sigma_l"] is None  # the seed learner has the one sigma_l
     assert (summary["model_version"], summary["examples"], summary["batches"]) == (0, 0, 0)
@@ -420,11 +421,12 @@ def test_two_different_logs_with_the_same_file_name_are_both_learned(capsys, dat
 
 def test_an_experts_mission_reports_its_noise_per_mixture_component(capsys, data, tmp_path):
     """`mission create --learner experts` fits a σ_l per component; `info` shows them, the
-    same as the service's own model of the mission."""
+    same as the service's own model of the mission; with --correlation-m 4 cells, its
+    examples count as 1/16 of independent ones."""
     data_dir, _, grid, _ = data
     code, out, err = run(
         capsys, "mission", "create", "--scene", "cli-dubai", "--learner", "experts",
-        "--data-dir", data_dir,
+        "--correlation-m", str(4 * grid.res), "--data-dir", data_dir,
     )  # fmt: skip
     assert code == 0, err
     mission_id = out.strip()
@@ -437,3 +439,5 @@ def test_an_experts_mission_reports_its_noise_per_mixture_component(capsys, data
     code, out, _ = run(capsys, "mission", "info", mission_id, "--data-dir", data_dir)
     assert code == 0 and "σ_l per mixture component" in out
     assert f"{expected[0]:.2f}" in out
+    assert summary["independent_examples"] == pytest.approx(summary["examples"] / 16, abs=0.05)
+    assert f"counted as    {summary['independent_examples']:g} independent examples" in out

@@ -21,6 +21,7 @@ from mollsvc.learning import (
     GroupNoise,
     SufficientStats,
     ard,
+    correlated_example_weight,
     fuse,
     log_evidence,
 )
@@ -553,6 +554,57 @@ def test_group_noise_falls_back_to_the_shared_sigma_where_it_cannot_be_fitted():
         bad.posterior()
     assert FeatureMap(fmap.stack_names, learner="pooled").noise_groups() is None
     assert FeatureMap(fmap.stack_names, ("a", "gmm_0", "gmm_1"), "experts").noise_groups() is None
+
+
+def test_an_example_weight_is_every_example_learned_with_that_weight():
+    """example_weight w: the posterior is the dense weighted one (Λ = αI + w·XᵀX/s²), and
+    the σ_l per group, evidence, ML-II and σ_p equal a model that learned every example
+    with weight w; the stored statistics stay what was learned; and σ_p widens."""
+    w = 0.0625
+    X, y, _ = make_data(300, 5, seed=8)
+    model = BayesianLinearModel(5, alpha=0.3, sigma_l=0.4, sigma_g=0.2, example_weight=w)
+    model.learn(X, y)
+    assert model.stats.n == 300 and model.data.n == pytest.approx(300 * w)
+    mean, V = dense_posterior(X, y, np.full(300, w), 0.3, 0.4**2 + 0.2**2)
+    np.testing.assert_allclose(model.posterior().mean, mean, rtol=1e-10)
+    np.testing.assert_allclose(model.covariance(), V, rtol=1e-10)
+    weighted = BayesianLinearModel(5, alpha=0.3, sigma_l=0.4, sigma_g=0.2)
+    weighted.learn(X, y, np.full(300, w))
+    np.testing.assert_allclose(model.log_evidence(), weighted.log_evidence(), rtol=1e-12)
+    np.testing.assert_allclose(model.ml2_sigma_l(), weighted.ml2_sigma_l(), rtol=1e-9)
+    stack, y3, comp, fmap = _three_noisy_components(4)
+    groups = GroupNoise(*fmap.noise_groups())
+    model = BayesianLinearModel(fmap.dim, alpha=0.5, group_noise=groups, example_weight=w)
+    model.learn(fmap(stack), y3)
+    weighted = BayesianLinearModel(fmap.dim, alpha=0.5, group_noise=groups)
+    weighted.learn(fmap(stack), y3, np.full(len(y3), w))
+    np.testing.assert_allclose(model.group_sigma_l(), weighted.group_sigma_l(), rtol=1e-9)
+    np.testing.assert_allclose(model.log_evidence(), weighted.log_evidence(), rtol=1e-10)
+    mu, sd = model.predict(fmap(stack))
+    ref_mu, ref_sd = weighted.predict(fmap(stack))
+    np.testing.assert_allclose(mu, ref_mu, atol=1e-10)
+    np.testing.assert_allclose(sd, ref_sd, atol=1e-10)
+    independent = BayesianLinearModel(fmap.dim, alpha=0.5, group_noise=groups)
+    independent.learn(fmap(stack), y3)
+    quiet = comp == 0
+    assert np.all(sd[quiet] > 2 * independent.predict(fmap(stack[quiet]))[1])
+    # the cached weighted statistics follow learning
+    model.learn(fmap(stack[:10]), y3[:10])
+    assert model.data.n == pytest.approx((len(y3) + 10) * w)
+    back = BayesianLinearModel.from_arrays(model.to_arrays())
+    assert back.example_weight == w
+    with pytest.raises(ValueError, match="example_weight"):
+        BayesianLinearModel(3, example_weight=0.0)
+
+
+def test_correlated_example_weight_counts_one_example_per_correlation_square():
+    assert correlated_example_weight(0.5, 2.0) == 1 / 16
+    assert correlated_example_weight(1.0, 2.0) == 1 / 4
+    assert correlated_example_weight(1.0, 0.5) == 1.0  # cells coarser than the correlation
+    assert correlated_example_weight(0.5, 0.0) == 1.0  # 0: every cell independent
+    for bad in [(0.0, 2.0), (0.5, -1.0), (0.5, float("nan"))]:
+        with pytest.raises(ValueError):
+            correlated_example_weight(*bad)
 
 
 def test_pooled_experts_are_the_shared_bands_beside_the_experts():

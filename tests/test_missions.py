@@ -321,15 +321,19 @@ def test_an_alignment_offset_reads_the_features_of_the_shifted_cells(mission_sce
     check_prediction(pred, stats, HYPER, window_features(shifted, window))
 
 
-@pytest.mark.parametrize("component_noise", [False, True])
+@pytest.mark.parametrize(
+    ("component_noise", "correlated"), [(False, False), (True, False), (True, True)]
+)
 def test_an_experts_mission_predicts_the_closed_form_posterior_of_per_component_features(
-    mission_scene, tmp_path, component_noise
+    mission_scene, tmp_path, component_noise, correlated
 ):
     """The ledger by hand, each example's features expanded by hand (feature b of
     component j at weight b·c + j, where j is the largest membership), then the dense
     posterior: the service's prediction matches it. With a noise per component (and no
     prior weight on it), component j's σ_l is the ML-II σ_l of a separate regression on its
-    own examples, and the dense posterior weighs each example by its component's noise."""
+    own examples, and the dense posterior weighs each example by its component's noise.
+    With labels correlated over 4 cells (correlation_m), every example weighs 1/16 in
+    both."""
     data_dir, scene = mission_scene
     service = MissionService(SceneStore(data_dir), MissionStore(f"sqlite:///{tmp_path}/m.db"))
     fs_id = scene.manifest["default_feature_set"]
@@ -345,7 +349,9 @@ def test_an_experts_mission_predicts_the_closed_form_posterior_of_per_component_
         learner="experts",
         component_noise=component_noise,
         noise_prior_n=0.0,
+        correlation_m=4 * grid.res if correlated else 0.0,
     )
+    w = 1 / 16 if correlated else 1.0
     mission = service.create_mission(scene.name, hyper).id
     log = random_log(grid, 300, seed=61, rows=(20, 300), cols=(30, 400), max_range=8.0)
     log.cost = labels_from_features(features, log, grid, 61)
@@ -372,13 +378,16 @@ def test_an_experts_mission_predicts_the_closed_form_posterior_of_per_component_
             rows = comp == j
             if rows.any():
                 one = BayesianLinearModel(k, alpha=hyper.alpha, sigma_g=hyper.sigma_g)
-                var_l[j] = one.learn(X[ok][rows], y[ok][rows]).ml2_sigma_l() ** 2
+                one.learn(X[ok][rows], y[ok][rows], np.full(int(rows.sum()), w))
+                var_l[j] = one.ml2_sigma_l() ** 2
         assert np.ptp(var_l**0.5) > 0.1  # the components differ: the test can tell them apart
         sigmas = service.summary(mission)["component_sigma_l"]
         np.testing.assert_allclose(sigmas, var_l**0.5, rtol=1e-5, atol=1e-6)
-    s2 = var_l[comp] + hyper.sigma_g**2
+    s2 = (var_l[comp] + hyper.sigma_g**2) / w
     V = np.linalg.inv(hyper.alpha * np.eye(k * c) + Phi.T @ (Phi / s2[:, None]))
     beta = V @ Phi.T @ (y[ok] / s2)
+    summary = service.summary(mission)
+    assert summary["independent_examples"] == pytest.approx(summary["examples"] * w, abs=0.05)
     window = Window(150, 100, 60, 40)
     Xw = window_features(features, window).reshape(-1, k)
     pred = service.predict(mission, window)

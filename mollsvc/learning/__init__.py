@@ -6,6 +6,7 @@ from mollsvc.learning.blr import (
     GroupNoise,
     Posterior,
     SufficientStats,
+    correlated_example_weight,
     fuse,
 )
 from mollsvc.learning.evidence import EvidenceProfile, log_evidence, prior_precision
@@ -21,6 +22,7 @@ __all__ = [
     "Posterior",
     "SufficientStats",
     "ard",
+    "correlated_example_weight",
     "fuse",
     "log_evidence",
     "prior_precision",

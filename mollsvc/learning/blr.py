@@ -121,6 +121,20 @@ class SufficientStats:
         """An independent copy."""
         return SufficientStats(self.G, self.b, self.yy, self.n, self.sy, self.compensation, self.q)
 
+    def scaled(self, weight: float) -> SufficientStats:
+        """The statistics as if every example had been learned with `weight` times its
+        weight (a new object; the compensation is scaled too, so it stays exact)."""
+        w = float(weight)
+        return SufficientStats(
+            self.G * w,
+            self.b * w,
+            self.yy * w,
+            self.n * w,
+            self.sy * w,
+            self.compensation * w,
+            self.q * w,
+        )
+
     def to_arrays(self) -> dict[str, Array]:
         """The exact state as a dict of float64 arrays (for np.savez, a database blob...)."""
         return {
@@ -408,6 +422,20 @@ def best_sigma_l(objective, var_g: float, candidates: ArrayLike | None = None) -
     return best
 
 
+def correlated_example_weight(cell_m: float, correlation_m: float) -> float:
+    """What one example (one cell of `cell_m` metres) counts as when labels are correlated
+    over `correlation_m` metres: the cells of one correlation_m × correlation_m square
+    together count as one independent example, so (cell_m / correlation_m)², at most 1.
+    correlation_m 0: every cell is independent (1)."""
+    if not (math.isfinite(cell_m) and cell_m > 0):
+        raise ValueError(f"cell size must be > 0 m, got {cell_m}")
+    if not (math.isfinite(correlation_m) and correlation_m >= 0):
+        raise ValueError(f"correlation length must be finite and >= 0 m, got {correlation_m}")
+    if correlation_m <= cell_m:
+        return 1.0
+    return (cell_m / correlation_m) ** 2
+
+
 class BayesianLinearModel:
     """Bayesian linear map from features to ln cost, learned and unlearned online.
 
@@ -418,6 +446,11 @@ class BayesianLinearModel:
     them or changing a hyperparameter all invalidate the cached posterior.
     group_noise: a σ_l per group of weights (`GroupNoise`), each fitted to its group's data
     with the shared sigma_l as its prior mode; None: sigma_l everywhere.
+    example_weight: what one learned example counts as, in (0, 1]. Labels of neighbouring
+    cells are correlated, so n of them carry the information of fewer independent ones
+    (`correlated_example_weight`); the posterior, the evidence, ML-II and the σ_l per group
+    see the statistics times this weight (`data`), as if every example had been learned
+    with it. `stats` stay what was learned.
     """
 
     def __init__(
@@ -429,7 +462,11 @@ class BayesianLinearModel:
         sigma_g: float = 0.25,
         stats: SufficientStats | None = None,
         group_noise: GroupNoise | None = None,
+        example_weight: float = 1.0,
     ):
+        if not (math.isfinite(example_weight) and 0 < example_weight <= 1):
+            raise ValueError(f"example_weight must be in (0, 1], got {example_weight}")
+        self.example_weight = float(example_weight)
         self.alpha = alpha
         self.sigma_l = sigma_l
         self.sigma_g = sigma_g
@@ -447,6 +484,21 @@ class BayesianLinearModel:
         self._cache: tuple[tuple, Posterior] | None = None
         # σ_l per group, fitted once per state of the statistics (posterior, evidence, summary)
         self._sigma_cache: tuple[SufficientStats, tuple, Array | None] | None = None
+        self._data_cache: tuple[SufficientStats, tuple, SufficientStats] | None = None
+
+    @property
+    def data(self) -> SufficientStats:
+        """The statistics the model infers from: `stats` times `example_weight` (the same
+        object when the weight is 1; else a copy cached per state of the statistics)."""
+        if self.example_weight == 1.0:
+            return self.stats
+        key = (self.stats.version, self.example_weight)
+        cached = self._data_cache
+        if cached is not None and cached[0] is self.stats and cached[1] == key:
+            return cached[2]
+        data = self.stats.scaled(self.example_weight)
+        self._data_cache = (self.stats, key, data)
+        return data
 
     @property
     def n_features(self) -> int:
@@ -482,15 +534,24 @@ class BayesianLinearModel:
         s2 = self.noise_var
         if not s2 > 0:
             raise ValueError("sigma_l² + sigma_g² must be > 0")
-        key = (self.stats, self.stats.version, a.tobytes(), s2, self.sigma_l, self.group_noise)
+        key = (
+            self.stats,
+            self.stats.version,
+            self.example_weight,
+            a.tobytes(),
+            s2,
+            self.sigma_l,
+            self.group_noise,
+        )
         cached = self._cache
         if cached is not None and cached[0][0] is key[0] and cached[0][1:] == key[1:]:
             return cached[1]
         s2w, row_noise = self._weight_noise(a)
         r = 1.0 / np.sqrt(s2w)
+        data = self.data
         if row_noise is not None:
-            self.group_noise.check_independent(self.stats.G)
-        lam = self.stats.G * r[:, None] * r[None, :]
+            self.group_noise.check_independent(data.G)
+        lam = data.G * r[:, None] * r[None, :]
         lam[np.diag_indices_from(lam)] += a
         try:
             chol = np.linalg.cholesky(lam)
@@ -499,7 +560,7 @@ class BayesianLinearModel:
                 "posterior precision is not positive definite: were examples unlearned "
                 "that had not been learned?"
             ) from exc
-        mean = scipy.linalg.cho_solve((chol, True), self.stats.b / s2w)
+        mean = scipy.linalg.cho_solve((chol, True), data.b / s2w)
         post = Posterior(mean, chol, row_noise)
         self._cache = (key, post)
         return post
@@ -510,11 +571,18 @@ class BayesianLinearModel:
         if self.group_noise is None:
             return None
         a = self.prior_precision()
-        key = (self.stats.version, a.tobytes(), self.sigma_l, self.sigma_g, self.group_noise)
+        key = (
+            self.stats.version,
+            self.example_weight,
+            a.tobytes(),
+            self.sigma_l,
+            self.sigma_g,
+            self.group_noise,
+        )
         cached = self._sigma_cache
         if cached is not None and cached[0] is self.stats and cached[1] == key:
             return cached[2]
-        sig = self.group_noise.sigma_l(self.stats, a, self.sigma_l, self.sigma_g)
+        sig = self.group_noise.sigma_l(self.data, a, self.sigma_l, self.sigma_g)
         self._sigma_cache = (self.stats, key, sig)
         return sig
 
@@ -557,9 +625,10 @@ class BayesianLinearModel:
     def log_evidence(self) -> float:
         """log p(y_1..y_n) (nats) of the learned labels under the prior and noise s².
 
-        Weights count as copies of an example (see `mollsvc.learning.evidence`).
+        Weights count as copies of an example (see `mollsvc.learning.evidence`), and so does
+        `example_weight`: this is the evidence of `data`.
         """
-        st = self.stats
+        st = self.data
         a = self.prior_precision()
         sig = self.group_sigma_l()
         if sig is None:
@@ -580,9 +649,9 @@ class BayesianLinearModel:
 
         candidates: σ_l values (ln cost) to choose from. Default: a log grid over
         [1e-3, 10] refined by bounded Brent search around the best grid point. Each candidate
-        costs O(k) after one eigendecomposition. Returns the chosen σ_l.
+        costs O(k) after one eigendecomposition. Returns the chosen σ_l (for `data`).
         """
-        st = self.stats
+        st = self.data
         if st.n <= 0:
             raise ValueError("ML-II needs learned examples; there are none")
         profile = EvidenceProfile(st.G, st.b, st.yy, st.n, self.prior_precision())
@@ -595,6 +664,7 @@ class BayesianLinearModel:
             "alpha": np.array(self.alpha, dtype=np.float64),
             "sigma_l": np.float64(self.sigma_l),
             "sigma_g": np.float64(self.sigma_g),
+            "example_weight": np.float64(self.example_weight),
             **self.stats.to_arrays(),
         }
 
@@ -609,6 +679,7 @@ class BayesianLinearModel:
             sigma_l=float(arrays["sigma_l"]),
             sigma_g=float(arrays["sigma_g"]),
             stats=stats,
+            example_weight=float(arrays.get("example_weight", 1.0)),
         )
 
 

@@ -32,6 +32,7 @@ from mollsvc.learning import (
     Posterior,
     SufficientStats,
     ard,
+    correlated_example_weight,
 )
 from mollsvc.ledger import CellExamples, LedgerPolicy, merge
 from mollsvc.precedence import Precedence
@@ -73,7 +74,12 @@ class Hyperparameters:
     noise_prior_n (examples) its weight (noise_prior_sigma_l, if set, is the mode instead
     of sigma_l), so a component whose labels its features do not
     explain predicts with a wide σ_p instead of a confident mean; the other learners (and an
-    experts model without the constant band) have the one sigma_l.
+    experts model without the constant band) have the one sigma_l;
+    correlation_m: the distance (m) over which neighbouring cells' labels are correlated —
+    the cells of a correlation_m square count as one independent example
+    (`mollsvc.learning.correlated_example_weight` of the scene's cell size), so that a
+    patch of a few hundred similar cells near the vehicle does not make the model
+    confident; 0 (the default, as first proposed): every cell is independent.
     """
 
     alpha: float | list[float] = 0.1
@@ -87,6 +93,7 @@ class Hyperparameters:
     component_noise: bool = True
     noise_prior_n: float = 20.0
     noise_prior_sigma_l: float | None = None
+    correlation_m: float = 0.0
 
     def __post_init__(self) -> None:
         alphas = np.atleast_1d(np.asarray(self.alpha, np.float64))
@@ -101,6 +108,7 @@ class Hyperparameters:
             "noise_prior_n": math.isfinite(self.noise_prior_n) and self.noise_prior_n >= 0,
             "noise_prior_sigma_l": self.noise_prior_sigma_l is None
             or 0 <= self.noise_prior_sigma_l <= MAX_SIGMA,
+            "correlation_m": math.isfinite(self.correlation_m) and self.correlation_m >= 0,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
@@ -108,7 +116,8 @@ class Hyperparameters:
                 f"invalid {', '.join(bad)}: alpha must be > 0, sigma_l and sigma_g in "
                 f"[0, {MAX_SIGMA:g}] (not both 0), max_range_m, range_bucket_m and "
                 f"confidence_sigma > 0, learner one of {', '.join(LEARNERS)}, "
-                f"noise_prior_n finite and >= 0, noise_prior_sigma_l in [0, {MAX_SIGMA:g}]"
+                f"noise_prior_n finite and >= 0, noise_prior_sigma_l in [0, {MAX_SIGMA:g}], "
+                "correlation_m finite and >= 0"
             )
         if self.sigma_l == 0 and self.sigma_g == 0:
             raise InvalidParameters("sigma_l and sigma_g cannot both be 0")
@@ -576,6 +585,9 @@ class MissionService:
             group_noise=None
             if groups is None
             else GroupNoise(*groups, hyper.noise_prior_n, hyper.noise_prior_sigma_l),
+            example_weight=correlated_example_weight(
+                self.scenes.open(record.scene).grid.resolution, hyper.correlation_m
+            ),
         )
         model.posterior()
         with self._lock:
@@ -665,6 +677,7 @@ class MissionService:
             "batches": record.n_batches,
             "samples_received": record.n_samples,
             "examples": round(record.stats.n),
+            "independent_examples": round(model.data.n, 1),
             "log_evidence": model.log_evidence() if record.stats.n > 0 else 0.0,
             "component_sigma_l": _listed(model.group_sigma_l()),
             "weights": dict(zip(self.feature_names(record), post.mean.tolist(), strict=True)),
