@@ -686,11 +686,12 @@ class MissionService:
         }
 
     def feature_selection(self, mission_id: str) -> tuple[ARDResult, list[str]]:
-        """ARD on the mission's statistics: the result and the names of the kept features."""
+        """ARD on the mission's statistics as its model counts them (`correlation_m`): the
+        result and the names of the kept features."""
         record = self.mission(mission_id)
         if record.stats.n < 2:
             raise InvalidParameters("feature selection needs at least 2 learned examples")
-        result = ard(record.stats)
+        result = ard(self.model(record).data)
         names = self.feature_names(record)
         return result, [names[i] for i in result.indices]
 
