@@ -22,10 +22,9 @@ from api.app import create_app
 from api.cli import check_bind
 from api.settings import Settings
 from mollsvc.cli import UsageError
-from mollsvc.cli_experiments import EXPERIMENT_CORRELATION_M
+from mollsvc.cli_experiments import EXPERIMENT_CORRELATION_M, experiment_hyperparameters
 from mollsvc.learning import LEARNERS
 from mollsvc.sample import sample_scene
-from mollsvc.service.missions import Hyperparameters
 from mollsvc.sim.courses import draw_courses
 from mollsvc.sim.table1 import format_table, plot_course, run_table1, summary, write_report
 from mollsvc.sim.transport import HttpClient
@@ -62,10 +61,8 @@ class BackgroundServer:
 
 
 def run_demo(args: argparse.Namespace) -> int:
-    hyper = Hyperparameters(  # (bad values fail here, before anything is served)
-        learner=args.learner,
-        correlation_m=0.0 if args.learner == "seed" else args.correlation_m,
-    )
+    # (bad values fail here, before anything is served)
+    hyper = experiment_hyperparameters(args, args.learner)
     settings = Settings(
         data_dir=args.data_dir,
         cache_mb=args.cache_mb,

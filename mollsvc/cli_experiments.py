@@ -166,7 +166,7 @@ def _drive_moll(
         every_s=every_s,
         max_time_s=args.minutes * 60,
         params=EXPERIMENT_DRIVE,
-        hyper=_hyper(args, learner),
+        hyper=experiment_hyperparameters(args, learner),
         references=references,
     )
 
@@ -174,7 +174,7 @@ def _drive_moll(
 def _cmd_table1(args: argparse.Namespace) -> int:
     from mollsvc.cli import UsageError
 
-    _hyper(args, args.learner)  # bad hyperparameters fail here, before any driving
+    experiment_hyperparameters(args, args.learner)  # bad values fail here, before any driving
     service = _service(args)
     name, world, image = _scene(args, service)
     try:
@@ -189,7 +189,7 @@ def _cmd_table1(args: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from None
 
     def new_client(course, learner: str | None) -> InProcessClient:
-        hyper = _hyper(args, learner)
+        hyper = experiment_hyperparameters(args, learner)
         return InProcessClient(service, service.create_mission(name, hyper).id)
 
     columns = {
@@ -243,7 +243,7 @@ def _cmd_learning_curve(args: argparse.Namespace) -> int:
     from mollsvc.sim import learning_curve as lc
     from mollsvc.sim.world import DEFAULT_CLASS_COSTS
 
-    _hyper(args, args.learner)  # bad hyperparameters fail here, before any driving
+    experiment_hyperparameters(args, args.learner)  # bad values fail here, before any driving
     service = _service(args)
     name, world, _ = _scene(args, service)
     fs_id = service.scenes.open(name).manifest["default_feature_set"]
@@ -506,9 +506,12 @@ def _plot_selection(report: dict, path: Path) -> None:
         ax.legend(fontsize=8)
 
 
-def _hyper(args: argparse.Namespace, learner: str | None) -> Hyperparameters | None:
-    """A MOLL mission's hyperparameters: the service's defaults, with `learner` and the
-    noise option if the experiment has them (None: all defaults)."""
+def experiment_hyperparameters(
+    args: argparse.Namespace, learner: str | None
+) -> Hyperparameters | None:
+    """A MOLL mission's hyperparameters (an experiment's or the demo's): the service's
+    defaults, with `learner` and the noise, confidence and correlation options where `args`
+    has them (None: all defaults)."""
     shared = getattr(args, "shared_noise", False)
     confidence = getattr(args, "confidence_sigma", None)
     prior_sigma = getattr(args, "noise_prior_sigma_l", None)
@@ -533,7 +536,7 @@ def _hyper(args: argparse.Namespace, learner: str | None) -> Hyperparameters | N
 
 def _noise_report(args: argparse.Namespace) -> dict:
     """The MOLL mission's noise and confidence settings, for an experiment's report."""
-    hyper = _hyper(args, args.learner) or Hyperparameters()
+    hyper = experiment_hyperparameters(args, args.learner) or Hyperparameters()
     keys = (
         "component_noise",
         "noise_prior_n",

@@ -260,7 +260,7 @@ def compute_features(
     if missing or set(have) - set(featureset.inputs) - {"nir"}:
         raise InvalidInput(
             f"feature set {featureset.id} needs layers {', '.join(featureset.inputs)}; "
-            f"scene {scene.name!r} has {', '.join(scene_inputs(scene))}"
+            f"scene {scene.name!r} has {', '.join(have)}"
         )
     _tune_for_blocks()
     with (
