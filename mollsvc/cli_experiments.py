@@ -133,6 +133,10 @@ EXPERIMENT_CORRELATION_M = 2.0
 """The experiments' and the demo's correlation length for MOLL's learner (m): labels of
 cells closer than this are taken as one example's worth (README: measured on three scenes)."""
 
+EXPERIMENT_PRIOR_COST = DriveParams().default_cost
+"""The experiments' and the demo's prior cost for MOLL's learner: before any example its map
+predicts what the planner assumes where nothing is known (not the cheapest cost)."""
+
 EXPERIMENT_DRIVE = DriveParams(push_every_s=DriveParams().prior_every_s)
 """In-process experiments send the samples gathered between two prior pulls as one batch
 just before the pull: the model at every pull is the same as with a batch per tick (the
@@ -510,14 +514,16 @@ def experiment_hyperparameters(
     args: argparse.Namespace, learner: str | None
 ) -> Hyperparameters | None:
     """A MOLL mission's hyperparameters (an experiment's or the demo's): the service's
-    defaults, with `learner` and the noise, confidence and correlation options where `args`
-    has them (None: all defaults)."""
+    defaults, with `learner` and the noise, confidence, correlation and prior-cost options
+    where `args` has them (None: all defaults)."""
     shared = getattr(args, "shared_noise", False)
     confidence = getattr(args, "confidence_sigma", None)
     prior_sigma = getattr(args, "noise_prior_sigma_l", None)
     prior_n = getattr(args, "noise_prior_n", None)
     correlation = getattr(args, "correlation_m", None)
-    if not (learner or shared) and confidence is prior_sigma is prior_n is correlation is None:
+    prior_cost = getattr(args, "prior_cost", None)
+    given = (confidence, prior_sigma, prior_n, correlation, prior_cost)
+    if not (learner or shared) and all(v is None for v in given):
         return None
     defaults = Hyperparameters()
     learner = learner or defaults.learner
@@ -531,6 +537,8 @@ def experiment_hyperparameters(
         correlation_m=defaults.correlation_m
         if correlation is None or learner == "seed"
         else correlation,
+        # …and with a prior mean of 0; --prior-cost 0 asks for that too
+        prior_cost=defaults.prior_cost if not prior_cost or learner == "seed" else prior_cost,
     )
 
 
@@ -543,6 +551,7 @@ def _noise_report(args: argparse.Namespace) -> dict:
         "noise_prior_sigma_l",
         "confidence_sigma",
         "correlation_m",
+        "prior_cost",
     )
     return {k: getattr(hyper, k) for k in keys}
 
@@ -584,6 +593,19 @@ def _learner_option(p: argparse.ArgumentParser) -> None:
         default=EXPERIMENT_CORRELATION_M,
         help="MOLL's learner (not the seed's): the cells of a square this wide (m) count as "
         "one independent example (0: every cell)",
+    )
+    prior_cost_option(p)
+
+
+def prior_cost_option(p: argparse.ArgumentParser) -> None:
+    """--prior-cost, MOLL's learner's prediction before any example (experiments, demo)."""
+    p.add_argument(
+        "--prior-cost",
+        type=float,
+        default=EXPERIMENT_PRIOR_COST,
+        help="MOLL's learner (not the seed's): the cost its map predicts before any example "
+        f"(default {EXPERIMENT_PRIOR_COST:g}, the planner's cost for unknown cells; 0: a prior "
+        "mean of 0, as first proposed)",
     )
 
 

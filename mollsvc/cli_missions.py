@@ -45,6 +45,7 @@ def _cmd_create(args: argparse.Namespace) -> int:
         correlation_m=args.correlation_m
         if args.correlation_m is not None
         else defaults.correlation_m,
+        prior_cost=args.prior_cost,
     )
     record = _service(args).create_mission(args.scene, hyper, args.feature_set)
     print(json.dumps({"id": record.id}) if args.json else record.id)
@@ -219,6 +220,12 @@ def add_mission_commands(
         type=float,
         help="labels are correlated over this distance (m): the cells of such a square "
         "count as one independent example (default 0: every cell)",
+    )
+    p.add_argument(
+        "--prior-cost",
+        type=float,
+        help="the cost the model predicts before any example (default: a prior mean of 0, "
+        "as first proposed)",
     )
     p.set_defaults(func=_cmd_create)
     p = sub.add_parser("info", parents=[common], help="model version, examples, evidence")

@@ -139,6 +139,7 @@ def test_create_prints_an_id_and_info_reports_the_mission(capsys, data):
         "noise_prior_n": 20.0,
         "noise_prior_sigma_l": None,
         "correlation_m": 0.0,
+        "prior_cost": None,
     }
     assert summary["component_sigma_l"] is None  # the seed learner has the one sigma_l
     assert (summary["model_version"], summary["examples"], summary["batches"]) == (0, 0, 0)
@@ -422,17 +423,18 @@ def test_two_different_logs_with_the_same_file_name_are_both_learned(capsys, dat
 def test_an_experts_mission_reports_its_noise_per_mixture_component(capsys, data, tmp_path):
     """`mission create --learner experts` fits a σ_l per component; `info` shows them, the
     same as the service's own model of the mission; with --correlation-m 4 cells, its
-    examples count as 1/16 of independent ones."""
+    examples count as 1/16 of independent ones; --prior-cost reaches the mission."""
     data_dir, _, grid, _ = data
     code, out, err = run(
         capsys, "mission", "create", "--scene", "cli-dubai", "--learner", "experts",
-        "--correlation-m", str(4 * grid.res), "--data-dir", data_dir,
+        "--correlation-m", str(4 * grid.res), "--prior-cost", "48", "--data-dir", data_dir,
     )  # fmt: skip
     assert code == 0, err
     mission_id = out.strip()
     ingest(capsys, data_dir, mission_id, write_csv(tmp_path / "s.csv", sample_log(grid, 800, 7)))
     summary = info(capsys, data_dir, mission_id)
     assert summary["hyperparameters"]["learner"] == "experts"
+    assert summary["hyperparameters"]["prior_cost"] == 48.0
     service = MissionService.open(data_dir)
     expected = service.model(service.mission(mission_id)).group_sigma_l()
     np.testing.assert_allclose(summary["component_sigma_l"], expected)

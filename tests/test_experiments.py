@@ -31,17 +31,20 @@ def test_table1_on_the_sample_scene(tmp_path, capsys):
     assert (report["component_noise"], report["confidence_sigma"]) == (True, 1.0)
     assert (report["noise_prior_n"], report["noise_prior_sigma_l"]) == (20.0, None)
     assert report["correlation_m"] == 2.0 and report["risk_z"] == 0.0
+    assert report["prior_cost"] == 48.0
     with Image.open(out / "dubai-sample-course-0.png") as image:
         assert image.format == "PNG"
 
 
 def test_table1_drives_missions_with_the_noise_and_confidence_it_is_given(tmp_path, capsys):
     """--shared-noise, --confidence-sigma and the noise prior reach every MOLL mission;
-    --correlation-m the experts one only (the seed learner stays as first proposed)."""
+    --correlation-m and --prior-cost the experts one only (the seed learner stays as first
+    proposed)."""
     data = tmp_path / "data"
     argv = ["experiment", "table1", "--data-dir", str(data), "--out", str(tmp_path / "out")]
     extra = ["--shared-noise", "--confidence-sigma", "1.5", "--min-distance", "80"]
     extra += ["--noise-prior-n", "500", "--noise-prior-sigma-l", "0.9", "--correlation-m", "3"]
+    extra += ["--prior-cost", "100"]
     assert main([*argv, "--courses", "1", "--max-distance", "120", *extra]) == 0
     store = MissionService.open(str(data)).missions
     params = [store.get(m).params for m in store.ids()]
@@ -49,11 +52,14 @@ def test_table1_drives_missions_with_the_noise_and_confidence_it_is_given(tmp_pa
     assert all(not p["component_noise"] and p["confidence_sigma"] == 1.5 for p in params)
     assert all((p["noise_prior_n"], p["noise_prior_sigma_l"]) == (500, 0.9) for p in params)
     assert {p["learner"]: p["correlation_m"] for p in params} == {"experts": 3.0, "seed": 0.0}
+    assert {p["learner"]: p["prior_cost"] for p in params} == {"experts": 100.0, "seed": None}
     # a bad value is refused before anything is driven (or the scene ingested)
     assert main([*argv, "--data-dir", str(tmp_path / "other"), "--noise-prior-n", "-1"]) == 2
     assert "noise_prior_n" in capsys.readouterr().err
     assert main([*argv, "--data-dir", str(tmp_path / "other"), "--correlation-m", "-2"]) == 2
     assert "correlation_m" in capsys.readouterr().err
+    assert main([*argv, "--data-dir", str(tmp_path / "other"), "--prior-cost", "3"]) == 2
+    assert "prior_cost" in capsys.readouterr().err
     assert not (tmp_path / "other").exists()
 
 

@@ -597,6 +597,78 @@ def test_an_example_weight_is_every_example_learned_with_that_weight():
         BayesianLinearModel(3, example_weight=0.0)
 
 
+def test_a_prior_mean_on_the_constant_is_the_dense_posterior_and_evidence_with_that_mean():
+    """prior_mean y0 on the constant: β ~ N(m, A⁻¹) with m = y0·e_const; the posterior is
+    Λ⁻¹(A m + Xᵀy/s²) and the evidence log N(y | X m, s²I + X A⁻¹ Xᵀ), both by hand (an
+    n×n normal); untrained, every cell predicts y0 with the prior's σ_p; the statistics
+    and the model's arrays keep what was learned and the mean."""
+    alpha, sigma_l, sigma_g, y0 = 0.3, 0.4, 0.2, np.log(48.0)
+    s2 = sigma_l**2 + sigma_g**2
+    X, y, _ = make_data(120, 5, seed=31)
+    hyper = dict(alpha=alpha, sigma_l=sigma_l, sigma_g=sigma_g)
+    model = BayesianLinearModel(5, **hyper, prior_mean=y0, constant_weights=[0])
+    untrained = BayesianLinearModel(5, **hyper)
+    mu, sd = model.predict(X)
+    np.testing.assert_allclose(mu, y0, rtol=1e-12)
+    np.testing.assert_allclose(sd, untrained.predict(X)[1], rtol=1e-12)
+    model.learn(X, y)
+    m = np.zeros(5)
+    m[0] = y0
+    A = np.diag(np.full(5, alpha))
+    lam = A + X.T @ X / s2
+    np.testing.assert_allclose(
+        model.posterior().mean, np.linalg.solve(lam, A @ m + X.T @ y / s2), rtol=1e-10
+    )
+    np.testing.assert_allclose(model.covariance(), np.linalg.inv(lam), rtol=1e-10)
+    ref = scipy.stats.multivariate_normal(X @ m, s2 * np.eye(120) + X @ X.T / alpha)
+    np.testing.assert_allclose(model.log_evidence(), ref.logpdf(y), rtol=1e-10)
+    shifted = BayesianLinearModel(5, **hyper).learn(X, y - y0)
+    np.testing.assert_allclose(model.ml2_sigma_l(), shifted.ml2_sigma_l(), rtol=1e-9)
+    np.testing.assert_allclose(model.stats.b, X.T @ y, rtol=1e-12)  # stats: what was learned
+    back = BayesianLinearModel.from_arrays(model.to_arrays())
+    assert back.prior_mean == y0 and back.constant_weights.tolist() == [0]
+    np.testing.assert_allclose(back.posterior().mean, model.posterior().mean, rtol=1e-12)
+    for bad in [dict(prior_mean=3.0), dict(prior_mean=3.0, constant_weights=[5])]:
+        with pytest.raises(ValueError, match="constant_weights"):
+            BayesianLinearModel(5, **bad)
+
+
+@pytest.mark.parametrize("learner", ["seed", "experts", "pooled"])
+def test_the_constant_weights_sum_to_one_in_every_example(learner):
+    stack, _, _, _ = _three_noisy_components(5)
+    fmap = FeatureMap(("const", "a", "b", "gmm_0", "gmm_1", "gmm_2"), learner=learner)
+    ones = fmap.constant_weights()
+    assert {"seed": 1, "experts": 3, "pooled": 1}[learner] == ones.size
+    assert all(fmap.weight_names[j].startswith("const") for j in ones)
+    np.testing.assert_array_equal(fmap(stack)[:, ones].sum(axis=1), 1.0)
+    assert FeatureMap(fmap.stack_names, ("a", "gmm_0"), learner).constant_weights().size == 0
+
+
+def test_a_prior_mean_with_a_noise_per_component_is_the_zero_mean_model_on_shifted_labels():
+    """Experts with σ_l per component and an example weight: with prior_mean y0 every
+    component's σ_l, the evidence and σ_p equal those of the zero-mean model learned on
+    y − y0 (the shifted q per component), and μ is that model's plus y0 — the shift is
+    applied to the weighted statistics exactly, also after unlearning."""
+    stack, y, _, fmap = _three_noisy_components(9)
+    groups = GroupNoise(*fmap.noise_groups(), prior_n=10.0)
+    hyper = dict(alpha=0.5, sigma_l=0.6, sigma_g=0.3, group_noise=groups, example_weight=0.25)
+    y0 = np.log(300.0)
+    model = BayesianLinearModel(
+        fmap.dim, **hyper, prior_mean=y0, constant_weights=fmap.constant_weights()
+    )
+    model.learn(fmap(stack), y).unlearn(fmap(stack[:40]), y[:40])
+    ref = BayesianLinearModel(fmap.dim, **hyper).learn(fmap(stack[40:]), y[40:] - y0)
+    np.testing.assert_allclose(model.group_sigma_l(), ref.group_sigma_l(), rtol=1e-8)
+    np.testing.assert_allclose(model.log_evidence(), ref.log_evidence(), rtol=1e-9)
+    mu, sd = model.predict(fmap(stack))
+    ref_mu, ref_sd = ref.predict(fmap(stack))
+    np.testing.assert_allclose(mu, ref_mu + y0, atol=1e-8)
+    np.testing.assert_allclose(sd, ref_sd, atol=1e-8)
+    # the zero-mean model on the raw labels differs: the shift is not a no-op
+    raw = BayesianLinearModel(fmap.dim, **hyper).learn(fmap(stack[40:]), y[40:])
+    assert np.abs(raw.predict(fmap(stack))[0] - mu).max() > 1e-3
+
+
 def test_correlated_example_weight_counts_one_example_per_correlation_square():
     assert correlated_example_weight(0.5, 2.0) == 1 / 16
     assert correlated_example_weight(1.0, 2.0) == 1 / 4

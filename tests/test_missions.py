@@ -31,7 +31,7 @@ from missions_helpers import (
 )
 from rasterio.windows import Window
 
-from mollsvc.errors import IncompatibleFeatureSet
+from mollsvc.errors import IncompatibleFeatureSet, InvalidParameters
 from mollsvc.features import FeatureParams
 from mollsvc.learning import BayesianLinearModel, SufficientStats
 from mollsvc.service.missions import Hyperparameters, MissionService
@@ -322,10 +322,11 @@ def test_an_alignment_offset_reads_the_features_of_the_shifted_cells(mission_sce
 
 
 @pytest.mark.parametrize(
-    ("component_noise", "correlated"), [(False, False), (True, False), (True, True)]
+    ("component_noise", "correlated", "prior_cost"),
+    [(False, False, None), (True, False, None), (True, True, None), (True, True, 300.0)],
 )
 def test_an_experts_mission_predicts_the_closed_form_posterior_of_per_component_features(
-    mission_scene, tmp_path, component_noise, correlated
+    mission_scene, tmp_path, component_noise, correlated, prior_cost
 ):
     """The ledger by hand, each example's features expanded by hand (feature b of
     component j at weight b·c + j, where j is the largest membership), then the dense
@@ -333,7 +334,8 @@ def test_an_experts_mission_predicts_the_closed_form_posterior_of_per_component_
     prior weight on it), component j's σ_l is the ML-II σ_l of a separate regression on its
     own examples, and the dense posterior weighs each example by its component's noise.
     With labels correlated over 4 cells (correlation_m), every example weighs 1/16 in
-    both."""
+    both. With a prior cost, every component's constant has the prior mean ln(prior_cost):
+    the dense posterior is V(A·m + Φᵀy/s²), and each σ_l that of the labels less it."""
     data_dir, scene = mission_scene
     service = MissionService(SceneStore(data_dir), MissionStore(f"sqlite:///{tmp_path}/m.db"))
     fs_id = scene.manifest["default_feature_set"]
@@ -350,7 +352,9 @@ def test_an_experts_mission_predicts_the_closed_form_posterior_of_per_component_
         component_noise=component_noise,
         noise_prior_n=0.0,
         correlation_m=4 * grid.res if correlated else 0.0,
+        prior_cost=prior_cost,
     )
+    y0 = 0.0 if prior_cost is None else np.log(prior_cost)
     w = 1 / 16 if correlated else 1.0
     mission = service.create_mission(scene.name, hyper).id
     log = random_log(grid, 300, seed=61, rows=(20, 300), cols=(30, 400), max_range=8.0)
@@ -378,14 +382,16 @@ def test_an_experts_mission_predicts_the_closed_form_posterior_of_per_component_
             rows = comp == j
             if rows.any():
                 one = BayesianLinearModel(k, alpha=hyper.alpha, sigma_g=hyper.sigma_g)
-                one.learn(X[ok][rows], y[ok][rows], np.full(int(rows.sum()), w))
+                one.learn(X[ok][rows], y[ok][rows] - y0, np.full(int(rows.sum()), w))
                 var_l[j] = one.ml2_sigma_l() ** 2
         assert np.ptp(var_l**0.5) > 0.1  # the components differ: the test can tell them apart
         sigmas = service.summary(mission)["component_sigma_l"]
         np.testing.assert_allclose(sigmas, var_l**0.5, rtol=1e-5, atol=1e-6)
     s2 = (var_l[comp] + hyper.sigma_g**2) / w
     V = np.linalg.inv(hyper.alpha * np.eye(k * c) + Phi.T @ (Phi / s2[:, None]))
-    beta = V @ Phi.T @ (y[ok] / s2)
+    m = np.zeros(k * c)
+    m[names.index("const") * c + np.arange(c)] = y0
+    beta = V @ (hyper.alpha * m + Phi.T @ (y[ok] / s2))
     summary = service.summary(mission)
     assert summary["independent_examples"] == pytest.approx(summary["examples"] * w, abs=0.05)
     window = Window(150, 100, 60, 40)
@@ -409,3 +415,29 @@ def test_an_experts_mission_predicts_the_closed_form_posterior_of_per_component_
         fresh = MissionService(SceneStore(data_dir), MissionStore(f"sqlite:///{tmp_path}/m.db"))
         again = fresh.summary(mission)["component_sigma_l"]
         np.testing.assert_allclose(again, var_l**0.5, rtol=1e-5, atol=1e-6)
+
+
+def test_an_untrained_mission_predicts_its_prior_cost_not_the_cheapest(mission_scene, tmp_path):
+    """With prior_cost, a mission that has learned nothing predicts that cost on every cell
+    with features (as first proposed, ln cost 0: the cheapest cost, 16); the prior cost must
+    lie in the cost range and needs the constant band among the features used."""
+    data_dir, scene = mission_scene
+    service = MissionService(SceneStore(data_dir), MissionStore(f"sqlite:///{tmp_path}/m.db"))
+    window = Window(150, 100, 60, 40)
+    for learner in ("seed", "experts", "pooled"):
+        prior = service.create_mission(scene.name, Hyperparameters(learner=learner, prior_cost=48))
+        zero = service.create_mission(scene.name, Hyperparameters(learner=learner))
+        pred, pred0 = service.predict(prior.id, window), service.predict(zero.id, window)
+        valid = np.isfinite(pred.cost)
+        assert valid.mean() > 0.9
+        np.testing.assert_allclose(pred.cost[valid], 48.0, rtol=1e-5)
+        np.testing.assert_allclose(pred0.cost[valid], 16.0, rtol=1e-5)
+        np.testing.assert_allclose(pred.sigma[valid], pred0.sigma[valid], rtol=1e-6)
+        assert service.hyper(service.mission(prior.id)).prior_cost == 48
+    for bad in (1.0, 1e6, float("nan")):
+        with pytest.raises(InvalidParameters, match="prior_cost"):
+            Hyperparameters(prior_cost=bad)
+    names = service.featuresets.load(scene.manifest["default_feature_set"]).names
+    no_constant = [n for n in names if n != "const"]
+    with pytest.raises(InvalidParameters, match="constant band"):
+        service.create_mission(scene.name, Hyperparameters(features=no_constant, prior_cost=48))

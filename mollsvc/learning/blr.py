@@ -1,8 +1,9 @@
 """Scoped Bayesian linear regression in information form (DESIGN.md §2).
 
 Model y = βᵀx + ε with ε ~ N(0, σ_l²); labels carry perception noise σ_g², so training
-uses s² = σ_l² + σ_g². Prior β ~ N(0, diag(α)⁻¹). The data statistics (G, b, yy, n) are the
-source of truth; the posterior Λ = diag(α) + G/s², β̂ = Λ⁻¹ b/s² is derived from them by
+uses s² = σ_l² + σ_g². Prior β ~ N(m, diag(α)⁻¹), with m = 0 (as first proposed) or a prior
+prediction y0 on the constant weights. The data statistics (G, b, yy, n) are the source of
+truth; the posterior Λ = diag(α) + G/s², β̂ = m + Λ⁻¹ (b − G m)/s² is derived from them by
 Cholesky on demand. Learning adds to the statistics and unlearning subtracts from them; a
 covariance is never downdated.
 
@@ -133,6 +134,28 @@ class SufficientStats:
             self.sy * w,
             self.compensation * w,
             self.q * w,
+        )
+
+    def shifted(self, y0: float, ones: ArrayLike) -> SufficientStats:
+        """The statistics of the labels y − y0 (a new object, for inference; its compensation
+        is folded into the values), for features of which those at indices `ones` sum to 1
+        in every example (a constant; or every mixture component's constant, one of which is
+        1), so that Σ w x = Σ_{j∈ones} G[:, j] and the shift is exact:
+        b − y0·Σwx, q − 2·y0·b + y0²·Σwx, yy − 2·y0·sy + y0²·n, sy − y0·n."""
+        y0 = float(y0)
+        k = self.k
+        full = self._packed() + self.compensation
+        G = full[: k * k].reshape(k, k)
+        b, q = full[k * k : k * k + k], full[k * k + k : k * k + 2 * k]
+        yy, n, sy = full[k * k + 2 * k :]
+        sx = G[:, np.asarray(ones, np.int64)].sum(axis=1)
+        return SufficientStats(
+            G,
+            b - y0 * sx,
+            yy - 2 * y0 * sy + y0 * y0 * n,
+            n,
+            sy - y0 * n,
+            q=q - 2 * y0 * b + y0 * y0 * sx,
         )
 
     def to_arrays(self) -> dict[str, Array]:
@@ -451,6 +474,12 @@ class BayesianLinearModel:
     (`correlated_example_weight`); the posterior, the evidence, ML-II and the σ_l per group
     see the statistics times this weight (`data`), as if every example had been learned
     with it. `stats` stay what was learned.
+    prior_mean: the ln cost the model predicts before any example (y0): the prior mean of
+    the `constant_weights` (indices of weights whose features sum to 1 in every example —
+    the constant, or each mixture component's constant in the experts model), the other
+    weights' being 0; so every cell's prior prediction is y0, and the model is the
+    zero-mean one on labels y − y0 (`data`). 0: the prior N(0, diag(α)⁻¹) as first proposed,
+    whose untrained map predicts ln cost 0 (below the cost range) everywhere.
     """
 
     def __init__(
@@ -463,10 +492,23 @@ class BayesianLinearModel:
         stats: SufficientStats | None = None,
         group_noise: GroupNoise | None = None,
         example_weight: float = 1.0,
+        prior_mean: float = 0.0,
+        constant_weights: ArrayLike | None = None,
     ):
         if not (math.isfinite(example_weight) and 0 < example_weight <= 1):
             raise ValueError(f"example_weight must be in (0, 1], got {example_weight}")
         self.example_weight = float(example_weight)
+        if not math.isfinite(prior_mean):
+            raise ValueError(f"prior_mean must be finite, got {prior_mean}")
+        ones = np.zeros(0, np.int64) if constant_weights is None else constant_weights
+        self._constant_weights = np.unique(np.asarray(ones, np.int64).reshape(-1))
+        if prior_mean != 0 and not self._constant_weights.size:
+            raise ValueError("a prior_mean needs the constant_weights it sits on")
+        if self._constant_weights.size and not (
+            self._constant_weights[0] >= 0 and self._constant_weights[-1] < n_features
+        ):
+            raise ValueError(f"constant_weights must be indices of the {n_features} weights")
+        self._prior_mean = float(prior_mean)
         self.alpha = alpha
         self.sigma_l = sigma_l
         self.sigma_g = sigma_g
@@ -487,16 +529,37 @@ class BayesianLinearModel:
         self._data_cache: tuple[SufficientStats, tuple, SufficientStats] | None = None
 
     @property
+    def prior_mean(self) -> float:
+        """y0, the prior prediction of every cell (ln cost); fixed for the model's life."""
+        return self._prior_mean
+
+    @property
+    def constant_weights(self) -> NDArray[np.int64]:
+        """Indices of the weights whose prior mean is `prior_mean`."""
+        return self._constant_weights.copy()
+
+    def prior_mean_vector(self) -> Array:
+        """m (k,): the prior mean of β."""
+        m = np.zeros(self.n_features)
+        m[self._constant_weights] = self._prior_mean
+        return m
+
+    @property
     def data(self) -> SufficientStats:
-        """The statistics the model infers from: `stats` times `example_weight` (the same
-        object when the weight is 1; else a copy cached per state of the statistics)."""
-        if self.example_weight == 1.0:
+        """The statistics the model infers from: `stats` times `example_weight`, of the
+        labels less `prior_mean` (the same object when neither applies; else a copy cached
+        per state of the statistics)."""
+        if self.example_weight == 1.0 and self._prior_mean == 0.0:
             return self.stats
         key = (self.stats.version, self.example_weight)
         cached = self._data_cache
         if cached is not None and cached[0] is self.stats and cached[1] == key:
             return cached[2]
-        data = self.stats.scaled(self.example_weight)
+        data = self.stats
+        if self.example_weight != 1.0:
+            data = data.scaled(self.example_weight)
+        if self._prior_mean != 0.0:
+            data = data.shifted(self._prior_mean, self._constant_weights)
         self._data_cache = (self.stats, key, data)
         return data
 
@@ -561,7 +624,7 @@ class BayesianLinearModel:
                 "that had not been learned?"
             ) from exc
         mean = scipy.linalg.cho_solve((chol, True), data.b / s2w)
-        post = Posterior(mean, chol, row_noise)
+        post = Posterior(self.prior_mean_vector() + mean, chol, row_noise)
         self._cache = (key, post)
         return post
 
@@ -626,7 +689,8 @@ class BayesianLinearModel:
         """log p(y_1..y_n) (nats) of the learned labels under the prior and noise s².
 
         Weights count as copies of an example (see `mollsvc.learning.evidence`), and so does
-        `example_weight`: this is the evidence of `data`.
+        `example_weight`: this is the evidence of `data`. With a `prior_mean` it is the
+        evidence of the labels less it, the same density (every prior prediction is y0).
         """
         st = self.data
         a = self.prior_precision()
@@ -665,6 +729,8 @@ class BayesianLinearModel:
             "sigma_l": np.float64(self.sigma_l),
             "sigma_g": np.float64(self.sigma_g),
             "example_weight": np.float64(self.example_weight),
+            "prior_mean": np.float64(self._prior_mean),
+            "constant_weights": self._constant_weights.astype(np.float64),
             **self.stats.to_arrays(),
         }
 
@@ -680,6 +746,8 @@ class BayesianLinearModel:
             sigma_g=float(arrays["sigma_g"]),
             stats=stats,
             example_weight=float(arrays.get("example_weight", 1.0)),
+            prior_mean=float(arrays.get("prior_mean", 0.0)),
+            constant_weights=np.asarray(arrays.get("constant_weights", []), np.int64),
         )
 
 

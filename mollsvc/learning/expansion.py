@@ -86,7 +86,21 @@ class FeatureMap:
             return None
         c = len(self.clusters)
         members = np.tile(np.arange(c, dtype=np.int64), len(self.bands))
-        return members, self.names.index(CONSTANT_BAND) * c + np.arange(c, dtype=np.int64)
+        return members, self.constant_weights()
+
+    def constant_weights(self) -> NDArray[np.int64]:
+        """The weights multiplying the constant band, whose features sum to 1 in every
+        example — seed: the constant; experts: each component's constant; pooled: the shared
+        constant (the components' deviations from it stay centred on 0). Empty when the
+        constant band is not used. A prior prediction sits on these
+        (`BayesianLinearModel(prior_mean=…)`)."""
+        if CONSTANT_BAND not in self.names:
+            return np.zeros(0, np.int64)
+        j = self.names.index(CONSTANT_BAND)
+        if self.learner == "experts":
+            c = len(self.clusters)
+            return j * c + np.arange(c, dtype=np.int64)
+        return np.array([j], np.int64)
 
     def __call__(self, stack_rows: NDArray) -> NDArray:
         """Stack rows (m, K) (every band of the stack) → what the weights multiply

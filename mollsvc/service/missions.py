@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 from rasterio.windows import Window
 
-from mollsvc.costs import from_log_cost, to_log_cost, valid_cost_mask
+from mollsvc.costs import COST_MAX, COST_MIN, from_log_cost, to_log_cost, valid_cost_mask
 from mollsvc.errors import IncompatibleFeatureSet, InvalidParameters, InvalidSamples
 from mollsvc.features import FeatureSet
 from mollsvc.learning import (
@@ -79,7 +79,13 @@ class Hyperparameters:
     the cells of a correlation_m square count as one independent example
     (`mollsvc.learning.correlated_example_weight` of the scene's cell size), so that a
     patch of a few hundred similar cells near the vehicle does not make the model
-    confident; 0 (the default, as first proposed): every cell is independent.
+    confident; 0 (the default, as first proposed): every cell is independent;
+    prior_cost: the cost (distance ratio, within the cost range) the model predicts for a
+    cell before it has learned anything — the prior mean of the constant weights is
+    ln(prior_cost) (`mollsvc.learning.FeatureMap.constant_weights`; needs the constant band),
+    so an untrained map reads this cost rather than the cheapest; None (the default, as
+    first proposed): a prior mean of 0, which predicts ln cost 0 (clipped to the cheapest
+    cost) until examples say otherwise.
     """
 
     alpha: float | list[float] = 0.1
@@ -94,6 +100,7 @@ class Hyperparameters:
     noise_prior_n: float = 20.0
     noise_prior_sigma_l: float | None = None
     correlation_m: float = 0.0
+    prior_cost: float | None = None
 
     def __post_init__(self) -> None:
         alphas = np.atleast_1d(np.asarray(self.alpha, np.float64))
@@ -109,6 +116,7 @@ class Hyperparameters:
             "noise_prior_sigma_l": self.noise_prior_sigma_l is None
             or 0 <= self.noise_prior_sigma_l <= MAX_SIGMA,
             "correlation_m": math.isfinite(self.correlation_m) and self.correlation_m >= 0,
+            "prior_cost": self.prior_cost is None or COST_MIN <= self.prior_cost <= COST_MAX,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
@@ -117,7 +125,7 @@ class Hyperparameters:
                 f"[0, {MAX_SIGMA:g}] (not both 0), max_range_m, range_bucket_m and "
                 f"confidence_sigma > 0, learner one of {', '.join(LEARNERS)}, "
                 f"noise_prior_n finite and >= 0, noise_prior_sigma_l in [0, {MAX_SIGMA:g}], "
-                "correlation_m finite and >= 0"
+                f"correlation_m finite and >= 0, prior_cost in [{COST_MIN:g}, {COST_MAX:g}]"
             )
         if self.sigma_l == 0 and self.sigma_g == 0:
             raise InvalidParameters("sigma_l and sigma_g cannot both be 0")
@@ -272,9 +280,14 @@ class MissionService:
                     f"{', '.join(unknown) or 'none'}; available: {', '.join(names)}"
                 )
         try:
-            k = _feature_map(names, hyper).dim
+            fmap = _feature_map(names, hyper)
         except ValueError as exc:
             raise InvalidParameters(str(exc)) from None
+        k = fmap.dim
+        if hyper.prior_cost is not None and not fmap.constant_weights().size:
+            raise InvalidParameters(
+                "prior_cost needs the constant band among the features the model uses"
+            )
         alpha = hyper.alpha
         if isinstance(alpha, list) and len(alpha) != k:
             raise InvalidParameters(f"alpha has {len(alpha)} values; the feature set has {k}")
@@ -575,7 +588,8 @@ class MissionService:
             if cached is not None and cached[0] == record.version:
                 return cached[1]
         hyper = self.hyper(record)
-        groups = self.feature_map(record).noise_groups() if hyper.component_noise else None
+        fmap = self.feature_map(record)
+        groups = fmap.noise_groups() if hyper.component_noise else None
         model = BayesianLinearModel(
             record.stats.k,
             alpha=np.asarray(hyper.alpha) if isinstance(hyper.alpha, list) else hyper.alpha,
@@ -588,6 +602,8 @@ class MissionService:
             example_weight=correlated_example_weight(
                 self.scenes.open(record.scene).grid.resolution, hyper.correlation_m
             ),
+            prior_mean=0.0 if hyper.prior_cost is None else math.log(hyper.prior_cost),
+            constant_weights=fmap.constant_weights(),
         )
         model.posterior()
         with self._lock:
