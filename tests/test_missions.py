@@ -441,3 +441,23 @@ def test_an_untrained_mission_predicts_its_prior_cost_not_the_cheapest(mission_s
     no_constant = [n for n in names if n != "const"]
     with pytest.raises(InvalidParameters, match="constant band"):
         service.create_mission(scene.name, Hyperparameters(features=no_constant, prior_cost=48))
+
+
+def test_a_mission_on_kept_features_keeps_the_constant_its_prior_cost_sits_on(
+    mission_scene, tmp_path
+):
+    """`mission_on_features` (feature selection's new mission): the kept bands with their
+    own alpha each; with a prior cost the constant stays even when ARD dropped it."""
+    data_dir, scene = mission_scene
+    service = MissionService(SceneStore(data_dir), MissionStore(f"sqlite:///{tmp_path}/m.db"))
+    names = list(service.featuresets.load(scene.manifest["default_feature_set"]).names)
+    alpha = [0.1 * (i + 1) for i in range(len(names))]
+    kept = names[:3]
+    for prior_cost, expected in ((None, kept), (48.0, [*kept, "const"])):
+        hyper = Hyperparameters(alpha=alpha, prior_cost=prior_cost)
+        source = service.create_mission(scene.name, hyper)
+        created = service.mission_on_features(source.id, kept)
+        assert service.feature_names(created) == expected
+        new = service.hyper(created)
+        assert new.alpha == [alpha[names.index(n)] for n in expected]
+        assert new.prior_cost == prior_cost

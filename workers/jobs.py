@@ -38,7 +38,7 @@ from mollsvc.service.alignment import (
     surface_png,
 )
 from mollsvc.service.exports import assemble_costmap, plan_bands, predict_band
-from mollsvc.service.missions import Hyperparameters, MissionService
+from mollsvc.service.missions import MissionService
 from mollsvc.service.routes import (
     CostSource,
     CostSpec,
@@ -222,14 +222,7 @@ def _selection_run(ctx: JobContext, params: dict, progress: Progress) -> dict:
         "created_mission": None,
     }
     if params["create_mission"]:
-        hyper = service.hyper(record)
-        kept_alpha = hyper.alpha
-        if isinstance(kept_alpha, list):
-            kept_alpha = [a for n, a in zip(names, kept_alpha, strict=True) if n in kept]
-        new_hyper = Hyperparameters(**{**hyper.to_dict(), "features": kept, "alpha": kept_alpha})
-        out["created_mission"] = service.create_mission(
-            record.scene, new_hyper, record.featureset_id
-        ).id
+        out["created_mission"] = service.mission_on_features(record.id, kept).id
     return out
 
 

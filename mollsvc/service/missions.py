@@ -23,6 +23,7 @@ from rasterio.windows import Window
 from mollsvc.costs import COST_MAX, COST_MIN, from_log_cost, to_log_cost, valid_cost_mask
 from mollsvc.errors import IncompatibleFeatureSet, InvalidParameters, InvalidSamples
 from mollsvc.features import FeatureSet
+from mollsvc.features.featureset import CONSTANT_BAND
 from mollsvc.learning import (
     LEARNERS,
     ARDResult,
@@ -700,6 +701,22 @@ class MissionService:
             "created_at": record.created_at,
             "updated_at": record.updated_at,
         }
+
+    def mission_on_features(self, mission_id: str, kept: list[str]) -> MissionRecord:
+        """A new mission like `mission_id` (scene, feature set, hyperparameters) using only
+        the bands `kept` (e.g. those ARD kept), with their own alpha if it has one per band.
+        With a prior cost the constant band stays: ARD pins an irrelevant constant at its
+        prior mean, which the constant's weight then holds."""
+        record = self.mission(mission_id)
+        hyper = self.hyper(record)
+        names = self.feature_names(record)
+        if hyper.prior_cost is not None and CONSTANT_BAND in names and CONSTANT_BAND not in kept:
+            kept = [*kept, CONSTANT_BAND]
+        alpha = hyper.alpha
+        if isinstance(alpha, list):
+            alpha = [a for n, a in zip(names, alpha, strict=True) if n in kept]
+        new = Hyperparameters(**{**hyper.to_dict(), "features": kept, "alpha": alpha})
+        return self.create_mission(record.scene, new, record.featureset_id)
 
     def feature_selection(self, mission_id: str) -> tuple[ARDResult, list[str]]:
         """ARD on the mission's statistics as its model counts them (`correlation_m`): the
