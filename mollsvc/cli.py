@@ -17,7 +17,7 @@ from rasterio.crs import CRS
 from rasterio.enums import Resampling
 from tqdm import tqdm
 
-from mollsvc.cli_experiments import add_experiment_commands
+from mollsvc.cli_experiments import add_experiment_commands, metres_list
 from mollsvc.cli_missions import add_mission_commands
 from mollsvc.errors import MollsvcError
 from mollsvc.features import FeatureParams, FeatureSet
@@ -97,12 +97,16 @@ def _cmd_scene_ingest(args: argparse.Namespace) -> int:
         assigned = AssignedGeoref(crs, args.pixel_size, _parse_origin(args.origin))
     store = _store(args)
     featureset = _feature_set(args.data_dir, args.feature_set) if args.feature_set else None
-    params = FeatureParams(
-        gabor_wavelength_m=args.gabor_wavelength,
-        window_m=args.window,
-        mixture_components=args.mixture_components,
-        seed=args.seed,
-    )
+    try:
+        params = FeatureParams(
+            gabor_wavelength_m=args.gabor_wavelength,
+            window_m=args.window,
+            context_m=args.context,
+            mixture_components=args.mixture_components,
+            seed=args.seed,
+        )
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
     update, close = _progress_bar(f"ingest {args.name}")
     try:
         scene = ingest(
@@ -259,6 +263,13 @@ def build_parser(extra: Sequence[AddCommands] = ()) -> argparse.ArgumentParser:
     )
     feats.add_argument(
         "--window", type=float, default=FeatureParams.window_m, help="mean/std window (m)"
+    )
+    feats.add_argument(
+        "--context",
+        type=metres_list,
+        default=(),
+        help="context windows (m, e.g. 1,3,10,20): intensity mean/std and CIELAB a*/b* means "
+        "over each (default none)",
     )
     feats.add_argument("--mixture-components", type=int, default=FeatureParams.mixture_components)
     feats.add_argument("--seed", type=int, default=FeatureParams.seed)

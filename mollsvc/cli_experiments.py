@@ -49,7 +49,12 @@ def _scene(
     labels = labels if labels is not None else args.labels
     if args.mixture_components < 1:
         raise UsageError(f"--mixture-components must be ≥ 1, got {args.mixture_components}")
-    params = FeatureParams(mixture_components=args.mixture_components)
+    try:
+        params = FeatureParams(
+            mixture_components=args.mixture_components, context_m=tuple(args.context_m)
+        )
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
     if image is None:
         name = register_sample_scene(service.scenes, params=params)
         grid = service.scenes.open(name).grid
@@ -77,11 +82,20 @@ def _scene(
         )
     elif featureset is None:
         fs_id = service.scenes.open(name).manifest.get("default_feature_set")
-        held = service.featuresets.load(fs_id).params.mixture_components if fs_id else None
-        if held != params.mixture_components:
+        held = service.featuresets.load(fs_id).params if fs_id else None
+        wanted = (params.mixture_components, params.context_m)
+        if held is None or (held.mixture_components, held.context_m) != wanted:
+            have = (
+                "no feature set"
+                if held is None
+                else (
+                    f"{held.mixture_components} mixture components and context windows "
+                    f"{list(held.context_m)}"
+                )
+            )
             raise UsageError(
-                f"scene {name} is there with {held} mixture components, not "
-                f"{params.mixture_components}: give another --name or --data-dir"
+                f"scene {name} is there with {have}, not {wanted[0]} and "
+                f"{list(wanted[1])}: give another --name or --data-dir"
             )
     grid = service.scenes.open(name).grid
     classes, names = load_classes(Path(labels), read_legend(args.legend, args.legend_key))
@@ -627,6 +641,22 @@ def _scene_options(p: argparse.ArgumentParser) -> None:
         help="mixture size of the scene's feature set (the bundled sample with another size "
         "is its own scene, e.g. dubai-sample-gmm12)",
     )
+    scene.add_argument(
+        "--context-m",
+        type=metres_list,
+        default=(),
+        help="context windows of the scene's feature set, e.g. 1,3,10,20 (m; default none)",
+    )
+
+
+def metres_list(text: str) -> tuple[float, ...]:
+    """'1,3,10,20' → (1.0, 3.0, 10.0, 20.0): an argparse type."""
+    try:
+        return tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected metres separated by commas, got {text!r}"
+        ) from None
 
 
 def _course_options(p: argparse.ArgumentParser) -> None:

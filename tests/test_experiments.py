@@ -227,3 +227,16 @@ def test_a_scene_given_as_files_is_not_reused_with_another_mixture_size(
 
     held = FeatureParams.mixture_components
     assert f"scene image_part_001 is there with {held} mixture components, not 4" in err
+
+
+def test_context_windows_that_cannot_be_computed_are_refused_before_any_ingest(tmp_path, capsys):
+    data = tmp_path / "data"
+    argv = ["experiment", "table1", "--data-dir", str(data), "--out", str(tmp_path / "out")]
+    assert main([*argv, "--context-m", "5"]) == 2  # the 5 m window is already there
+    assert "window_m" in capsys.readouterr().err
+    assert main([*argv, "--context-m", "2,2"]) == 2
+    assert "distinct" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main([*argv, "--context-m", "wide"])
+    assert "metres separated by commas" in capsys.readouterr().err
+    assert list(MissionService.open(str(data)).scenes.names()) == []  # nothing ingested

@@ -109,3 +109,24 @@ def test_fitting_and_computing_in_one_go_equals_fitting_then_computing(autzen_sc
         assert a.profile == b.profile
         assert np.array_equal(a.read(), b.read())
         assert a.overviews(1) == b.overviews(1)
+
+
+def test_a_feature_set_without_context_windows_keeps_its_id_and_one_with_them_round_trips(
+    autzen_scene,
+):
+    """Feature sets saved before context windows existed have no "context_m" key: one
+    without windows writes none (its id, a hash of the dict, is unchanged); one with them
+    keeps them through JSON."""
+    import dataclasses
+    import json
+
+    from mollsvc.features import FeatureSet
+
+    store, scene, _ = autzen_scene
+    featureset = FeatureSetRegistry(store.data_dir).load(scene.manifest["default_feature_set"])
+    assert "context_m" not in featureset.to_dict()["params"]
+    assert featureset.id == scene.manifest["default_feature_set"]
+    params = dataclasses.replace(featureset.params, context_m=(1.0, 10.0))
+    wider = dataclasses.replace(featureset, params=params)
+    back = FeatureSet.from_dict(json.loads(json.dumps(wider.to_dict())))
+    assert back.params.context_m == (1.0, 10.0) and back.id == wider.id != featureset.id

@@ -1,7 +1,8 @@
 """Colour and texture features against independent references.
 
-References: Python's `colorsys` for HSV, `scipy.ndimage.convolve` with the documented 2-D
-Gabor kernels for the filter bank, and `scipy.ndimage.uniform_filter` for window statistics.
+References: Python's `colorsys` for HSV, scikit-image's `rgb2lab` for CIELAB,
+`scipy.ndimage.convolve` with the documented 2-D Gabor kernels for the filter bank, and
+`scipy.ndimage.uniform_filter` for window statistics.
 """
 
 from __future__ import annotations
@@ -14,8 +15,10 @@ import numpy as np
 import pytest
 import rasterio
 import scipy.ndimage as ndi
+from skimage.color import rgb2lab
 
-from mollsvc.features.colour import grey_intensity, hsv_features, to_unit_float
+from mollsvc.features import BlockInputs, FeatureParams, raw_feature_names, raw_features
+from mollsvc.features.colour import grey_intensity, hsv_features, lab_ab, to_unit_float
 from mollsvc.features.texture import (
     gabor_kernels,
     gabor_max_response,
@@ -133,3 +136,47 @@ def test_odd_window_is_the_nearest_odd_pixel_count_of_at_least_three():
     assert odd_window(2.0, 1.0) == 3
     assert odd_window(0.1, 1.0) == 3
     assert odd_window(4.0, 1.0) == 5
+
+
+def test_lab_ab_equals_scikit_image_cielab():
+    """Within 0.5 of scikit-image's a*, b* (D65; OpenCV's float conversion rounds its
+    constants differently), on random colours, greys, black and white."""
+    rgb = random_rgb_with_greys(4000, seed=5)
+    a, b = lab_ab(rgb)
+    ref = rgb2lab(np.moveaxis(rgb, 0, -1).astype(np.float64))
+    assert a.dtype == b.dtype == np.float32
+    np.testing.assert_allclose(a, ref[..., 1], atol=0.5)
+    np.testing.assert_allclose(b, ref[..., 2], atol=0.5)
+
+
+def test_context_windows_add_intensity_moments_and_lab_means_over_each(shared_data):
+    """context_m (1 m and 10 m at 0.5 m: 3 and 21 px): per window mean_/std_ of the luma and
+    lab_a_/lab_b_ means, equal to uniform filters of the luma and of scikit-image's a*/b*
+    (mirrored edges); the halo covers the widest window; bad windows are refused."""
+    with rasterio.open(shared_data / "dubai" / "tile_1" / "images" / "image_part_001.jpg") as ds:
+        rgb = ds.read()[:, :120, :140].astype(np.float32) / np.float32(255.0)
+    params = FeatureParams(context_m=(1, 10))
+    names = raw_feature_names(("image",), params)
+    assert names[-8:] == (
+        "mean_1m", "std_1m", "lab_a_1m", "lab_b_1m", "mean_10m", "std_10m", "lab_a_10m",
+        "lab_b_10m",
+    )  # fmt: skip
+    assert raw_feature_names(("image",), FeatureParams()) == names[:-8]
+    raw = raw_features(BlockInputs(valid=np.ones(rgb.shape[1:], bool), rgb=rgb), params, 0.5)
+    assert raw.shape == (len(names), 120, 140)
+    grey = grey_intensity(rgb).astype(np.float64)
+    lab = rgb2lab(np.moveaxis(rgb, 0, -1).astype(np.float64))
+    for metres, size in ((1, 3), (10, 21)):
+        mean = ndi.uniform_filter(grey, size, mode="mirror")
+        std = np.sqrt(np.maximum(ndi.uniform_filter(grey**2, size, mode="mirror") - mean**2, 0))
+        got = dict(zip(names, raw, strict=True))
+        np.testing.assert_allclose(got[f"mean_{metres}m"], mean, atol=1e-5)
+        np.testing.assert_allclose(got[f"std_{metres}m"], std, atol=1e-4)
+        for band, ch in (("a", 1), ("b", 2)):
+            ref = ndi.uniform_filter(lab[..., ch], size, mode="mirror")
+            np.testing.assert_allclose(got[f"lab_{band}_{metres}m"], ref, atol=0.5)
+    assert params.halo_px(0.5) == 10 > FeatureParams().halo_px(0.5)  # the Gabor's, 7 px
+    assert raw_feature_names(("bw",), params)[-4:] == ("mean_1m", "std_1m", "mean_10m", "std_10m")
+    for bad in [(0,), (3, 3), (5,), (float("nan"),)]:
+        with pytest.raises(ValueError, match="context"):
+            FeatureParams(context_m=bad)

@@ -27,6 +27,13 @@ def hsv_features(rgb: np.ndarray) -> dict[str, np.ndarray]:
     return {"hue_sin": hue_sin, "hue_cos": hue_cos, "saturation": saturation, "value": value}
 
 
+def lab_ab(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """CIELAB a* (green → red) and b* (blue → yellow) of (3, rows, cols) float32 sRGB in
+    [0, 1] (D65) → two (rows, cols) float32, about [-128, 127]."""
+    _, a, b = cv2.split(cv2.cvtColor(_interleaved(rgb), cv2.COLOR_RGB2Lab))
+    return a, b
+
+
 def ndvi(red: np.ndarray, nir: np.ndarray) -> np.ndarray:
     """Normalised difference vegetation index (NIR − R) / (NIR + R) of (rows, cols) float32
     reflectances in [0, 1] → (rows, cols) float32 in [-1, 1]; 0 where both are 0."""

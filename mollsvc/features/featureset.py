@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -31,6 +32,9 @@ class FeatureParams:
     - gabor_wavelength_m: wavelength of the Gabor bank (m);
     - gabor_orientations: number of evenly spaced orientations in [0, π);
     - window_m: side of the window for intensity mean/std and elevation roughness (m);
+    - context_m: sides of further windows (m), each adding the intensity mean and std over
+      it and, for colour imagery, the CIELAB a* and b* means (context around a cell: what
+      surrounds water, a yard or a canopy); () none, as first proposed;
     - mixture_components / mixture_samples: Gaussian mixture size and fit subsample size;
     - range_percentiles: (low, high) percentiles of each raw feature mapped to -1 and 1;
     - seed: makes the subsample, and so the ranges and mixture, reproducible.
@@ -39,10 +43,21 @@ class FeatureParams:
     gabor_wavelength_m: float = 2.0
     gabor_orientations: int = 10
     window_m: float = 5.0
+    context_m: tuple[float, ...] = ()
     mixture_components: int = 6
     mixture_samples: int = 20000
     range_percentiles: tuple[float, float] = (0.5, 99.5)
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        context = tuple(float(w) for w in self.context_m)
+        object.__setattr__(self, "context_m", context)
+        if not all(math.isfinite(w) and w > 0 for w in context) or len(set(context)) != len(
+            context
+        ):
+            raise ValueError(f"context windows must be distinct and > 0 m, got {context}")
+        if self.window_m in context:
+            raise ValueError(f"context windows must differ from window_m ({self.window_m:g} m)")
 
     def gabor_wavelength_px(self, resolution_m: float) -> float:
         """Wavelength in pixels (at least 3 px, so the bank stays below Nyquist)."""
@@ -56,6 +71,7 @@ class FeatureParams:
         return max(
             gabor_radius(self.gabor_wavelength_px(resolution_m)),
             self.window_px(resolution_m) // 2,
+            *(odd_window(w, resolution_m) // 2 for w in self.context_m),
             1,
         )
 
@@ -96,6 +112,10 @@ class FeatureSet:
     def to_dict(self) -> dict:
         params = asdict(self.params)
         params["range_percentiles"] = list(params["range_percentiles"])
+        if params["context_m"]:
+            params["context_m"] = list(params["context_m"])
+        else:  # absent, as before context windows existed: the id of such a set is unchanged
+            del params["context_m"]
         return {
             "format_version": self.format_version,
             "params": params,
@@ -115,6 +135,7 @@ class FeatureSet:
             )
         params = dict(d["params"])
         params["range_percentiles"] = tuple(params["range_percentiles"])
+        params["context_m"] = tuple(params.get("context_m", ()))
         return cls(
             FeatureParams(**params),
             tuple(d["inputs"]),

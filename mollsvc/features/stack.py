@@ -6,6 +6,8 @@ Raw features (on the scene grid, float32):
 - B&W imagery: intensity;
 - texture of the intensity (B&W if given, else luma of the colour): gabor (max response
   over the bank), mean_<w>m and std_<w>m over a w-metre window;
+- context, for every window c of `context_m`: mean_<c>m and std_<c>m of the intensity and,
+  for colour imagery, lab_a_<c>m and lab_b_<c>m, the CIELAB a*/b* means;
 - elevation: slope (degrees, of the ground: DTM, else DEM, else DSM), roughness (std of the
   surface: DSM, else DEM, else DTM, over the window), hag (DSM − DTM, when both are given).
 The stack is the raw features rescaled to [-1, 1], the mixture memberships, and a constant 1.
@@ -17,10 +19,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mollsvc.features.colour import grey_intensity, hsv_features, ndvi
+from mollsvc.features.colour import grey_intensity, hsv_features, lab_ab, ndvi
 from mollsvc.features.elevation import height_above_ground, roughness, slope_degrees
 from mollsvc.features.featureset import FeatureParams, FeatureSet
-from mollsvc.features.texture import gabor_max_response, window_mean_std
+from mollsvc.features.texture import gabor_max_response, odd_window, window_mean_std
 
 
 @dataclass
@@ -52,6 +54,10 @@ def raw_feature_names(inputs: tuple[str, ...], params: FeatureParams) -> tuple[s
     if "bw" in inputs:
         names.append("intensity")
     names += ["gabor", f"mean_{window}", f"std_{window}"]
+    for c in params.context_m:
+        names += [f"mean_{c:g}m", f"std_{c:g}m"]
+        if "image" in inputs:
+            names += [f"lab_a_{c:g}m", f"lab_b_{c:g}m"]
     elevation = [k for k in ("dem", "dsm", "dtm") if k in inputs]
     if elevation:
         names += ["slope", "roughness"]
@@ -79,6 +85,13 @@ def raw_features(block: BlockInputs, params: FeatureParams, resolution_m: float)
     )
     window = params.window_px(resolution_m)
     out += list(window_mean_std(intensity, window))
+    if params.context_m:
+        ab = lab_ab(block.rgb[:3]) if block.rgb is not None else None
+        for c in params.context_m:
+            size = odd_window(c, resolution_m)
+            out += list(window_mean_std(intensity, size))
+            if ab is not None:
+                out += [window_mean_std(band, size)[0] for band in ab]
     ground = next((e for e in (block.dtm, block.dem, block.dsm) if e is not None), None)
     surface = next((e for e in (block.dsm, block.dem, block.dtm) if e is not None), None)
     if ground is not None:
