@@ -83,19 +83,21 @@ def _scene(
     elif featureset is None:
         fs_id = service.scenes.open(name).manifest.get("default_feature_set")
         held = service.featuresets.load(fs_id).params if fs_id else None
-        wanted = (params.mixture_components, params.context_m)
-        if held is None or (held.mixture_components, held.context_m) != wanted:
-            have = (
-                "no feature set"
-                if held is None
-                else (
-                    f"{held.mixture_components} mixture components and context windows "
-                    f"{list(held.context_m)}"
+        differ = (
+            ["no feature set"]
+            if held is None
+            else [
+                f"{have} {what}, not {want}"
+                for what, have, want in (
+                    ("mixture components", held.mixture_components, params.mixture_components),
+                    ("context windows (m)", list(held.context_m), list(params.context_m)),
                 )
-            )
+                if have != want
+            ]
+        )
+        if differ:
             raise UsageError(
-                f"scene {name} is there with {have}, not {wanted[0]} and "
-                f"{list(wanted[1])}: give another --name or --data-dir"
+                f"scene {name} is there with {'; '.join(differ)}: give another --name or --data-dir"
             )
     grid = service.scenes.open(name).grid
     classes, names = load_classes(Path(labels), read_legend(args.legend, args.legend_key))

@@ -227,6 +227,8 @@ def test_a_scene_given_as_files_is_not_reused_with_another_mixture_size(
 
     held = FeatureParams.mixture_components
     assert f"scene image_part_001 is there with {held} mixture components, not 4" in err
+    assert main([*argv, "--context-m", "2"]) == 2
+    assert "with [] context windows (m), not [2.0]" in capsys.readouterr().err
 
 
 def test_context_windows_that_cannot_be_computed_are_refused_before_any_ingest(tmp_path, capsys):
