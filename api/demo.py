@@ -22,11 +22,7 @@ from api.app import create_app
 from api.cli import check_bind
 from api.settings import Settings
 from mollsvc.cli import UsageError
-from mollsvc.cli_experiments import (
-    EXPERIMENT_CORRELATION_M,
-    experiment_hyperparameters,
-    prior_cost_option,
-)
+from mollsvc.cli_experiments import experiment_hyperparameters, moll_learning_options
 from mollsvc.learning import LEARNERS
 from mollsvc.sample import sample_scene
 from mollsvc.sim.courses import draw_courses
@@ -153,13 +149,6 @@ def add_demo_command(commands: argparse._SubParsersAction, common: argparse.Argu
         help="MOLL's learner (default experts: one model per mixture component, each with "
         "its own noise)",
     )
-    p.add_argument(
-        "--correlation-m",
-        type=float,
-        default=EXPERIMENT_CORRELATION_M,
-        help="MOLL's learner (not the seed's): the cells of a square this wide (m) count as "
-        f"one independent example (default {EXPERIMENT_CORRELATION_M:g}; 0: every cell)",
-    )
-    prior_cost_option(p)
+    moll_learning_options(p)
     p.add_argument("--exit", action="store_true", help="stop when the drives are done")
     p.set_defaults(func=run_demo)

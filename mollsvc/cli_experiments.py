@@ -82,19 +82,14 @@ def _scene(
         )
     elif featureset is None:
         fs_id = service.scenes.open(name).manifest.get("default_feature_set")
-        held = service.featuresets.load(fs_id).params if fs_id else None
-        differ = (
-            ["no feature set"]
-            if held is None
-            else [
-                f"{have} {what}, not {want}"
-                for what, have, want in (
-                    ("mixture components", held.mixture_components, params.mixture_components),
-                    ("context windows (m)", list(held.context_m), list(params.context_m)),
-                )
-                if have != want
-            ]
-        )
+        differ = ["no feature set"]
+        if fs_id:
+            held = service.featuresets.load(fs_id).params
+            pairs = (
+                ("mixture components", held.mixture_components, params.mixture_components),
+                ("context windows (m)", list(held.context_m), list(params.context_m)),
+            )
+            differ = [f"{have} {what}, not {want}" for what, have, want in pairs if have != want]
         if differ:
             raise UsageError(
                 f"scene {name} is there with {'; '.join(differ)}: give another --name or --data-dir"
@@ -603,18 +598,19 @@ def _learner_option(p: argparse.ArgumentParser) -> None:
         help="MOLL's prior is used where σ_p is below this (ln cost; default the service's, "
         f"{Hyperparameters().confidence_sigma:g})",
     )
+    moll_learning_options(p)
+
+
+def moll_learning_options(p: argparse.ArgumentParser) -> None:
+    """--correlation-m and --prior-cost, MOLL's learner's (not the seed's) settings that
+    differ from the service's defaults in the experiments and the demo."""
     p.add_argument(
         "--correlation-m",
         type=float,
         default=EXPERIMENT_CORRELATION_M,
         help="MOLL's learner (not the seed's): the cells of a square this wide (m) count as "
-        "one independent example (0: every cell)",
+        f"one independent example (default {EXPERIMENT_CORRELATION_M:g}; 0: every cell)",
     )
-    prior_cost_option(p)
-
-
-def prior_cost_option(p: argparse.ArgumentParser) -> None:
-    """--prior-cost, MOLL's learner's prediction before any example (experiments, demo)."""
     p.add_argument(
         "--prior-cost",
         type=float,
