@@ -571,19 +571,20 @@ def test_an_example_weight_is_every_example_learned_with_that_weight():
     weighted = BayesianLinearModel(5, alpha=0.3, sigma_l=0.4, sigma_g=0.2)
     weighted.learn(X, y, np.full(300, w))
     np.testing.assert_allclose(model.log_evidence(), weighted.log_evidence(), rtol=1e-12)
-    np.testing.assert_allclose(model.ml2_sigma_l(), weighted.ml2_sigma_l(), rtol=1e-9)
+    # ML-II's Brent search stops within 1e-7 in ln σ_l
+    np.testing.assert_allclose(model.ml2_sigma_l(), weighted.ml2_sigma_l(), rtol=1e-6)
     stack, y3, comp, fmap = _three_noisy_components(4)
     groups = GroupNoise(*fmap.noise_groups())
     model = BayesianLinearModel(fmap.dim, alpha=0.5, group_noise=groups, example_weight=w)
     model.learn(fmap(stack), y3)
     weighted = BayesianLinearModel(fmap.dim, alpha=0.5, group_noise=groups)
     weighted.learn(fmap(stack), y3, np.full(len(y3), w))
-    np.testing.assert_allclose(model.group_sigma_l(), weighted.group_sigma_l(), rtol=1e-9)
+    np.testing.assert_allclose(model.group_sigma_l(), weighted.group_sigma_l(), rtol=1e-6)
     np.testing.assert_allclose(model.log_evidence(), weighted.log_evidence(), rtol=1e-10)
     mu, sd = model.predict(fmap(stack))
     ref_mu, ref_sd = weighted.predict(fmap(stack))
-    np.testing.assert_allclose(mu, ref_mu, atol=1e-10)
-    np.testing.assert_allclose(sd, ref_sd, atol=1e-10)
+    np.testing.assert_allclose(mu, ref_mu, atol=1e-6)
+    np.testing.assert_allclose(sd, ref_sd, atol=1e-6)
     independent = BayesianLinearModel(fmap.dim, alpha=0.5, group_noise=groups)
     independent.learn(fmap(stack), y3)
     quiet = comp == 0
@@ -623,7 +624,8 @@ def test_a_prior_mean_on_the_constant_is_the_dense_posterior_and_evidence_with_t
     ref = scipy.stats.multivariate_normal(X @ m, s2 * np.eye(120) + X @ X.T / alpha)
     np.testing.assert_allclose(model.log_evidence(), ref.logpdf(y), rtol=1e-10)
     shifted = BayesianLinearModel(5, **hyper).learn(X, y - y0)
-    np.testing.assert_allclose(model.ml2_sigma_l(), shifted.ml2_sigma_l(), rtol=1e-9)
+    # ML-II's Brent search stops within 1e-7 in ln σ_l: equal to that precision
+    np.testing.assert_allclose(model.ml2_sigma_l(), shifted.ml2_sigma_l(), rtol=1e-6)
     np.testing.assert_allclose(model.stats.b, X.T @ y, rtol=1e-12)  # stats: what was learned
     back = BayesianLinearModel.from_arrays(model.to_arrays())
     assert back.prior_mean == y0 and back.constant_weights.tolist() == [0]
@@ -658,12 +660,14 @@ def test_a_prior_mean_with_a_noise_per_component_is_the_zero_mean_model_on_shift
     )
     model.learn(fmap(stack), y).unlearn(fmap(stack[:40]), y[:40])
     ref = BayesianLinearModel(fmap.dim, **hyper).learn(fmap(stack[40:]), y[40:] - y0)
-    np.testing.assert_allclose(model.group_sigma_l(), ref.group_sigma_l(), rtol=1e-8)
-    np.testing.assert_allclose(model.log_evidence(), ref.log_evidence(), rtol=1e-9)
+    # each σ_l is ML-II's, whose Brent search stops within 1e-7 in ln σ_l: equal to that
+    # precision, and so are what σ_l enters (the evidence is stationary there)
+    np.testing.assert_allclose(model.group_sigma_l(), ref.group_sigma_l(), rtol=1e-6)
+    np.testing.assert_allclose(model.log_evidence(), ref.log_evidence(), rtol=1e-7)
     mu, sd = model.predict(fmap(stack))
     ref_mu, ref_sd = ref.predict(fmap(stack))
-    np.testing.assert_allclose(mu, ref_mu + y0, atol=1e-8)
-    np.testing.assert_allclose(sd, ref_sd, atol=1e-8)
+    np.testing.assert_allclose(mu, ref_mu + y0, atol=1e-6)
+    np.testing.assert_allclose(sd, ref_sd, atol=1e-6)
     # the zero-mean model on the raw labels differs: the shift is not a no-op
     raw = BayesianLinearModel(fmap.dim, **hyper).learn(fmap(stack[40:]), y[40:])
     assert np.abs(raw.predict(fmap(stack))[0] - mu).max() > 1e-3
