@@ -1,12 +1,13 @@
-"""Simulator invariants on the real labelled sample scene: determinism, perception noise
-statistics, interventions, and the oracle driving the planner's optimum."""
+"""Simulator invariants on the real labelled sample scene (and a real LiDAR suburb):
+determinism, perception noise statistics, interventions, and the oracle driving the
+planner's optimum."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from mollsvc.planning import least_cost_path, path_cost
+from mollsvc.planning import cost_to_go, least_cost_path, path_cost
 from mollsvc.service.missions import MissionService
 from mollsvc.service.scenes import register_sample_scene
 from mollsvc.sim.courses import DRIVABLE_MAX_COST, draw_courses
@@ -14,7 +15,7 @@ from mollsvc.sim.drive import DriveParams, drive
 from mollsvc.sim.perception import Perception, Sensor
 from mollsvc.sim.planner import PlanningMap, block_max, plan_weight
 from mollsvc.sim.transport import InProcessClient
-from mollsvc.sim.world import LETHAL_COST, sample_world
+from mollsvc.sim.world import LETHAL_COST, load_classes, sample_world
 from tests.api_helpers import truth_cost
 
 PERFECT = Perception(noise_at_0=0.0, noise_per_m=0.0, misclass_at_0=0.0, misclass_per_m=0.0)
@@ -234,3 +235,38 @@ def test_one_mission_driven_over_several_runs_learns_every_runs_batches(setup, c
     record = service.mission(mission)
     assert not any(r.finished for r in runs)
     assert record.n_batches == 2 * 50  # 10 s at 5 Hz, twice: none taken for a retry
+
+
+def test_a_detour_the_true_map_makes_worth_it_is_progress(shared_data):
+    """On a real LiDAR suburb (IGN LiDAR HD, 2.5 m classes) the cheapest way to the goal
+    skirts houses and gardens for minutes, getting no closer as the crow walks through the
+    trees; with a perfect map and perception the vehicle drives it without an
+    intervention — progress is the true least cost to go, not distance."""
+    import rasterio
+
+    from mollsvc.sim.world import read_legend, world_from_classes
+    from tiles.grid import GridSpec
+
+    labels = shared_data / "ign_lidarhd" / "derived_0382_6565_cls_2p5m.tif"
+    with rasterio.open(labels) as ds:
+        grid = GridSpec(ds.crs, ds.transform, ds.width, ds.height)
+    classes, names = load_classes(labels, read_legend(shared_data / "ign_lidarhd" / "classes.json"))
+    world = world_from_classes(grid, classes, names)
+    course = draw_courses(world, 1, seed=0, min_distance_m=400.0)[0]
+    params = DriveParams()
+    result = drive(world, course.start, course.goal, "oracle", perception=PERFECT, params=params)
+    assert result.finished and result.interventions == 0
+    # distance to the goal through passable cells, as the crow walks (trees included)
+    pmap = PlanningMap(world.grid, 1)
+    passable = world.cost < LETHAL_COST
+    unit = np.where(passable, 1.0, np.inf)
+    goal = pmap.cell_of(*course.goal)
+    crow = cost_to_go(unit, goal, resolution=world.grid.resolution)
+    r, c = world.grid.xy_to_rowcol(result.track[:, 0], result.track[:, 1])
+    along = crow[r, c]
+    best, since, longest = np.inf, 0, 0
+    for i, d in enumerate(along):
+        if d < best - 1.0:
+            best, since = d, i
+        longest = max(longest, i - since)
+    assert longest / params.tick_hz > params.stuck_s  # distance would have counted it stuck

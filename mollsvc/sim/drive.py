@@ -16,10 +16,11 @@ prior) then does not turn the vehicle back and forth between two near-equal rout
 Interventions (counted, the run continues):
 - entering a lethal cell (true cost ≥ LETHAL_COST): the operator moves the vehicle back
   to its last safe pose (where it was at the start of that tick) and marks the cell;
-- no progress — the remaining distance to the goal along passable cells of the true map
-  (geodesic, so a needed detour is progress) not improved by 1 m for `stuck_s` seconds —
-  the operator moves the vehicle back to the pose of its best progress and shows it the
-  true costs within `guide_radius_m`.
+- no progress — the least cost to the goal on the true map, under the planner's objective
+  (`true_cost_to_go`: a detour the true map makes worth it is progress), not improved by
+  that of 1 m of road for `stuck_s` seconds — the operator moves the vehicle back to the
+  pose of its best progress and shows it the true costs within `guide_radius_m`. (With a
+  perfect map the vehicle makes progress with every step it drives.)
 A run that has not reached the goal after `max_time_s` ends unfinished.
 """
 
@@ -33,10 +34,10 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from mollsvc.costs import speed_mps
+from mollsvc.costs import COST_MIN, speed_mps
 from mollsvc.planning import cost_to_go, path_cost
 from mollsvc.sim.perception import Perception, Sensor
-from mollsvc.sim.planner import PlanningMap, block_max
+from mollsvc.sim.planner import PlanningMap, block_max, plan_weight
 from mollsvc.sim.world import LETHAL_COST, World
 
 MODES = ("perception", "moll", "oracle")
@@ -173,7 +174,8 @@ def drive(
     path: NDArray[np.float64] | None = None
     next_plan, next_prior, next_push = 0.0, 0.0, 0.0
     unsent: list[NDArray[np.float64]] = []
-    remaining = geodesic_distance(world, pmap, goal_cell)
+    remaining = true_cost_to_go(world, pmap, goal_cell)
+    step = float(plan_weight(np.array(COST_MIN), pmap.objective, pmap.blocked_above))
     best_dist, best_pose, best_t = remaining[pmap.cell_of(*pos)], pos.copy(), 0.0
     planned_version = -1
     while t < params.max_time_s:
@@ -233,7 +235,7 @@ def drive(
             pos, path = safe, None
             track.append(np.full(2, np.nan))  # the operator moved it: break the track
         d = remaining[pmap.cell_of(*pos)]
-        if d < best_dist - 1.0:
+        if d < best_dist - step:  # 1 m of road closer
             best_dist, best_pose, best_t = d, pos.copy(), t
         elif t - best_t >= params.stuck_s:
             stuck_events += 1
@@ -246,14 +248,16 @@ def drive(
     return _result(mode, False, t, distance, lethal_entries, stuck_events, replans, track, visited)
 
 
-def geodesic_distance(
+def true_cost_to_go(
     world: World, pmap: PlanningMap, goal_cell: tuple[int, int]
 ) -> NDArray[np.float64]:
-    """Metres from each planning cell to the goal through cells passable on the true map
-    (inf where the goal cannot be reached)."""
-    passable = block_max(world.cost, pmap.factor, LETHAL_COST) < LETHAL_COST
-    unit = np.where(passable, 1.0, np.inf)
-    return cost_to_go(unit, goal_cell, resolution=pmap.resolution)
+    """The least cost from each planning cell to the goal on the true map under the
+    planner's objective (cost × metres, or seconds), through passable cells; inf where
+    the goal cannot be reached."""
+    true_cost = block_max(world.cost, pmap.factor, LETHAL_COST)
+    weight = plan_weight(true_cost, pmap.objective, pmap.blocked_above)
+    weight[true_cost >= LETHAL_COST] = np.inf
+    return cost_to_go(weight, goal_cell, resolution=pmap.resolution)
 
 
 def _result(mode, finished, t, distance, lethal, stuck, replans, track, visited) -> RunResult:

@@ -40,9 +40,22 @@ DEFAULT_CLASS_COSTS: dict[str, float] = {
     "tree canopy / forest": 10000.0,
     "impervious (other, incl. buildings)": COST_MAX,
     "no data": COST_MAX,
+    # IGN LiDAR HD classes (../shared/data/ign_lidarhd/classes.json): the class of a cell's
+    # highest point; "ground" holds roads and bare ground alike, "unclassified" is mostly
+    # vehicles, walls, fences and street furniture
+    "ground": 32.0,
+    "low vegetation (<0.5 m)": 48.0,
+    "medium vegetation (0.5-1.5 m)": 10000.0,
+    "high vegetation (>1.5 m)": 10000.0,
+    "bridge deck": 16.0,
+    "building": COST_MAX,
+    "unclassified": COST_MAX,
+    "permanent above-ground structure (sursol perenne)": COST_MAX,
+    "miscellaneous built structure": COST_MAX,
 }
 """Ground-truth cost per class: road 16, unpaved/barren 32, low vegetation (and the Dubai
-"Unlabeled" open ground) 48, trees 10 000 (passable, crawling), buildings and water lethal."""
+"Unlabeled" open ground) 48, trees and shrubs 10 000 (passable, crawling), buildings,
+water and other structures lethal."""
 
 LETHAL_COST = COST_MAX
 """A true cost at or above this is impassable (entering it is an intervention)."""
