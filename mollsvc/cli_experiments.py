@@ -30,6 +30,13 @@ from mollsvc.sim.transport import InProcessClient
 from mollsvc.sim.world import load_classes, read_legend, sample_world, world_from_classes
 from tiles.ingest import AssignedGeoref, InputRaster
 
+ELEVATION_OPTIONS = {
+    "dem": "digital elevation model",
+    "dsm": "digital surface model (with --dtm: height above ground)",
+    "dtm": "digital terrain model",
+}
+"""A labelled scene's elevation inputs, by option (and input kind)."""
+
 
 def _scene(
     args: argparse.Namespace,
@@ -40,13 +47,17 @@ def _scene(
     featureset=None,
 ):
     """(scene name, world, RGB image) of a labelled scene given as files (default: the
-    experiment's own --image/--labels; without them the bundled sample). `featureset`:
+    experiment's own --image, --dem/--dsm/--dtm and --labels; without imagery or elevation
+    the bundled sample; a training scene given by `image` has no elevation). `featureset`:
     apply that feature set instead of fitting one; else the scene's features are fitted
-    with --mixture-components (a scene already there must have been)."""
+    with --mixture-components (a scene already there must have been). The RGB image is for
+    plots: the imagery, or its first elevation raster stretched to grey."""
     from mollsvc.cli import UsageError, _parse_crs, _parse_origin
 
-    image = image if image is not None else args.image
+    own = image is None
+    image = args.image if own else image
     labels = labels if labels is not None else args.labels
+    elevation = {k: getattr(args, k) for k in ELEVATION_OPTIONS if own and getattr(args, k)}
     if args.mixture_components < 1:
         raise UsageError(f"--mixture-components must be ≥ 1, got {args.mixture_components}")
     try:
@@ -55,15 +66,18 @@ def _scene(
         )
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    if image is None:
+    if image is None and not elevation:
         name = register_sample_scene(service.scenes, params=params)
         grid = service.scenes.open(name).grid
         from mollsvc.sample import sample_scene
 
         return name, sample_world(grid), _rgb(sample_scene().image)
     if labels is None or args.legend is None:
-        raise UsageError("--image needs --labels and --legend")
-    name = name or args.name or Path(image).stem
+        raise UsageError("a labelled scene (--image or elevation) needs --labels and --legend")
+    inputs = [InputRaster("image", Path(image))] if image else []
+    inputs += [InputRaster(kind, Path(path)) for kind, path in elevation.items()]
+    files = [i.path for i in inputs]
+    name = name or args.name or Path(files[0]).stem
     if not service.scenes.exists(name):
         assigned = None
         if args.pixel_size is not None:
@@ -74,7 +88,7 @@ def _scene(
         ingest(
             service.scenes,
             name,
-            [InputRaster("image", Path(image))],
+            inputs,
             assigned=assigned,
             crs=_parse_crs(args.crs) if assigned is None else None,
             params=params,
@@ -106,7 +120,7 @@ def _scene(
         world = world_from_classes(grid, classes, names, costs)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    return name, world, _rgb(image)
+    return name, world, _rgb(files[0])
 
 
 def _rgb(path) -> np.ndarray:
@@ -624,6 +638,10 @@ def moll_learning_options(p: argparse.ArgumentParser) -> None:
 def _scene_options(p: argparse.ArgumentParser) -> None:
     scene = p.add_argument_group("labelled scene (default: the bundled sample)")
     scene.add_argument("--image", help="imagery")
+    for kind, what in ELEVATION_OPTIONS.items():
+        scene.add_argument(
+            f"--{kind}", help=f"{what} (m): elevation features; alone, a scene of elevation only"
+        )
     scene.add_argument("--labels", help="label raster or RGB-coded mask, same pixel grid")
     scene.add_argument("--legend", help="JSON: colour '(r, g, b)' or code → class name")
     scene.add_argument("--legend-key", help="the legend's table inside the JSON, if nested")

@@ -274,17 +274,19 @@ def plan_inputs(
     assigned: AssignedGeoref | None = None,
 ) -> tuple[list[_Source], GridSpec]:
     """Check inputs (readable, georeferenced or assigned, overlapping; imagery first) and
-    plan the scene grid, reading only headers. Raises InvalidInput saying what is wrong."""
+    plan the scene grid, reading only headers: the grid of the imagery, or of the first
+    elevation input for a scene of elevation only (e.g. gridded LiDAR). Raises
+    InvalidInput saying what is wrong."""
     inputs = list(inputs)
     if not inputs:
-        raise InvalidInput("nothing to ingest: give at least one imagery input (--image or --bw)")
+        raise InvalidInput(
+            "nothing to ingest: give imagery (--image or --bw) or elevation (--dem, --dsm, --dtm)"
+        )
     kinds = [i.kind for i in inputs]
     for kind in set(kinds):
         if kinds.count(kind) > 1:
             raise InvalidInput(f"more than one {kind} input; give each kind at most once")
     imagery = [i for i in inputs if i.kind in IMAGE_KINDS]
-    if not imagery:
-        raise InvalidInput("a scene needs imagery: give --image (colour) or --bw")
     ordered = imagery + [i for i in inputs if i.kind not in IMAGE_KINDS]
     sources = [_inspect(i, assigned) for i in ordered]
     for src in sources:

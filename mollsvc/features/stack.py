@@ -4,8 +4,9 @@ Raw features (on the scene grid, float32):
 - colour imagery: hue_sin, hue_cos, saturation, value; with a near-infrared band (4-band
   imagery such as NAIP: input "nir") also ndvi;
 - B&W imagery: intensity;
-- texture of the intensity (B&W if given, else luma of the colour): gabor (max response
-  over the bank), mean_<w>m and std_<w>m over a w-metre window;
+- texture of the intensity (B&W if given, else luma of the colour; a scene of elevation
+  only: its height above ground, else its surface, in metres — `texture_layer`): gabor
+  (max response over the bank), mean_<w>m and std_<w>m over a w-metre window;
 - context, for every window c of `context_m`: mean_<c>m and std_<c>m of the intensity and,
   for colour imagery, lab_a_<c>m and lab_b_<c>m, the CIELAB a*/b* means;
 - elevation: slope (degrees, of the ground: DTM, else DEM, else DSM), roughness (std of the
@@ -74,10 +75,8 @@ def raw_features(block: BlockInputs, params: FeatureParams, resolution_m: float)
     if block.nir is not None:
         out.append(ndvi(block.rgb[0], block.nir))
     if block.bw is not None:
-        intensity = block.bw
-        out.append(intensity)
-    else:
-        intensity = grey_intensity(block.rgb[:3])
+        out.append(block.bw)
+    intensity = texture_layer(block)
     out.append(
         gabor_max_response(
             intensity, params.gabor_wavelength_px(resolution_m), params.gabor_orientations
@@ -100,6 +99,22 @@ def raw_features(block: BlockInputs, params: FeatureParams, resolution_m: float)
     if block.dsm is not None and block.dtm is not None:
         out.append(height_above_ground(block.dsm, block.dtm))
     return np.stack(out).astype(np.float32, copy=False)
+
+
+def texture_layer(block: BlockInputs) -> np.ndarray:
+    """What texture and context features are computed on: the B&W imagery, else the luma
+    of the colour imagery, else (a scene of elevation only, e.g. LiDAR) the height above
+    ground DSM − DTM in metres, else the surface elevation (DSM, else DEM, else DTM)."""
+    if block.bw is not None:
+        return block.bw
+    if block.rgb is not None:
+        return grey_intensity(block.rgb[:3])
+    if block.dsm is not None and block.dtm is not None:
+        return height_above_ground(block.dsm, block.dtm)
+    surface = next((e for e in (block.dsm, block.dem, block.dtm) if e is not None), None)
+    if surface is None:
+        raise ValueError("features need imagery or elevation")
+    return surface
 
 
 def feature_stack(raw: np.ndarray, featureset: FeatureSet) -> np.ndarray:

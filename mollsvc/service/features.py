@@ -132,8 +132,10 @@ def _fit_windows(scene: Scene, seed: int) -> list[Window]:
 
 def _fit_inputs(scene: Scene) -> tuple[str, ...]:
     inputs = scene_inputs(scene)
-    if not any(k in inputs for k in ("image", "bw")):
-        raise InvalidInput(f"scene {scene.name!r} has no imagery to compute features from")
+    if not inputs:
+        raise InvalidInput(
+            f"scene {scene.name!r} has neither imagery nor elevation to compute features from"
+        )
     return inputs
 
 
