@@ -242,3 +242,43 @@ def test_context_windows_that_cannot_be_computed_are_refused_before_any_ingest(t
         main([*argv, "--context-m", "wide"])
     assert "metres separated by commas" in capsys.readouterr().err
     assert list(MissionService.open(str(data)).scenes.names()) == []  # nothing ingested
+
+
+def test_table1_on_a_lidar_scene_of_elevation_only(tmp_path, capsys, shared_data):
+    """A georeferenced LiDAR class raster with its DSM and DTM, no imagery: the scene is
+    ingested from the elevation, the classes get the default table's LiDAR costs, and the
+    course plot is drawn on the DSM."""
+    folder = shared_data / "ign_lidarhd"
+    out = tmp_path / "out"
+    argv = [
+        "experiment",
+        "table1",
+        "--data-dir",
+        str(tmp_path / "data"),
+        "--out",
+        str(out),
+        "--dsm",
+        str(folder / "derived_0292_6833_dsm_2p5m.tif"),
+        "--dtm",
+        str(folder / "derived_0292_6833_dtm_2p5m.tif"),
+        "--labels",
+        str(folder / "derived_0292_6833_cls_2p5m.tif"),
+        "--legend",
+        str(folder / "classes.json"),
+        "--courses",
+        "1",
+        "--min-distance",
+        "60",
+        "--max-distance",
+        "100",
+    ]
+    assert main(argv) == 0
+    report = json.loads((out / "table1.json").read_text())
+    assert report["scene"] == "derived_0292_6833_dsm_2p5m"
+    assert all(report["courses"][0][m]["finished"] for m in ("perception", "moll", "oracle"))
+    scene = MissionService.open(str(tmp_path / "data")).scenes.open(report["scene"])
+    assert {"dsm", "dtm"} <= set(scene.layers) and "image" not in scene.layers
+    with Image.open(out / "derived_0292_6833_dsm_2p5m-course-0.png") as image:
+        assert image.format == "PNG"
+    assert main([*argv[:6], "--dsm", argv[7]]) == 2  # elevation without labels
+    assert "needs --labels and --legend" in capsys.readouterr().err

@@ -300,3 +300,54 @@ def test_ingest_without_features_stores_only_the_inputs(shared_data, tmp_path):
     assert "default_feature_set" not in scene.manifest
     assert store.names() == ["irc"]
     assert not (tmp_path / "featuresets").exists()
+
+
+# (d) IGN LiDAR HD gridded at 2.5 m: elevation only, no imagery
+
+
+def test_a_scene_of_elevation_only_has_the_dsms_grid_and_texture_of_its_height(
+    shared_data, tmp_path
+):
+    """DSM + DTM without imagery: the scene takes the DSM's own grid, and its texture
+    features are those of the height above ground DSM − DTM (here the 5 m mean, a 3 px box,
+    against scipy's uniform filter away from the edges)."""
+    import scipy.ndimage
+
+    folder = shared_data / "ign_lidarhd"
+    dsm_path = folder / "derived_0292_6833_dsm_2p5m.tif"
+    store = SceneStore(tmp_path)
+    scene = ingest(
+        store,
+        "lidar",
+        [
+            InputRaster("dsm", dsm_path),
+            InputRaster("dtm", folder / "derived_0292_6833_dtm_2p5m.tif"),
+        ],
+        resampling=Resampling.nearest,
+        params=FAST,
+    )
+    with rasterio.open(dsm_path) as ds:
+        assert scene.grid.transform == ds.transform and scene.grid.shape == ds.shape
+        assert scene.grid.crs == ds.crs
+    assert set(scene.layers) == {"dsm", "dtm", feature_layer(scene)}
+    featureset = FeatureSetRegistry(tmp_path).load(scene.manifest["default_feature_set"])
+    assert featureset.raw_names == ("gabor", "mean_5m", "std_5m", "slope", "roughness", "hag")
+    hag = np.ma.getdata(whole(scene, "dsm")[0]).astype(np.float64) - np.ma.getdata(
+        whole(scene, "dtm")[0]
+    )
+    k = featureset.raw_names.index("mean_5m")
+    lo, hi = featureset.low[k], featureset.high[k]
+    mean = scipy.ndimage.uniform_filter(hag, size=3, mode="mirror")
+    expected = np.clip(2 * (mean - lo) / (hi - lo) - 1, -1, 1)
+    feature = scene.reader(feature_layer(scene)).read_values(
+        Window(0, 0, scene.grid.width, scene.grid.height)
+    )[k]
+    np.testing.assert_allclose(
+        np.ma.getdata(feature)[1:-1, 1:-1], expected[1:-1, 1:-1], atol=0.5 * FEATURE_SCALE + 1e-5
+    )
+    assert hag.max() > 10  # a town: houses and trees stand out of the ground
+
+
+def test_a_scene_with_neither_imagery_nor_elevation_is_refused(tmp_path):
+    with pytest.raises(InvalidInput, match=r"give imagery .* or elevation"):
+        ingest(SceneStore(tmp_path), "x", [], features=False)
