@@ -51,7 +51,8 @@ def _scene(
     the bundled sample; a training scene given by `image` has no elevation). `featureset`:
     apply that feature set instead of fitting one; else the scene's features are fitted
     with --mixture-components (a scene already there must have been). The RGB image is for
-    plots: the imagery, or its first elevation raster stretched to grey."""
+    plots: the imagery, else the height above ground (DSM and DTM) or the first
+    elevation raster stretched to grey."""
     from mollsvc.cli import UsageError, _parse_crs, _parse_origin
 
     own = image is None
@@ -120,6 +121,8 @@ def _scene(
         world = world_from_classes(grid, classes, names, costs)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    if image is None and {"dsm", "dtm"} <= elevation.keys():
+        return name, world, _height_grey(elevation["dsm"], elevation["dtm"])
     return name, world, _rgb(files[0])
 
 
@@ -141,6 +144,16 @@ def _rgb(path) -> np.ndarray:
     if rgb.dtype != np.uint8:
         rgb = cv2.normalize(rgb.astype(np.float32), None, 0, 255, cv2.NORM_MINMAX)
     return rgb.astype(np.uint8)
+
+
+def _height_grey(dsm_path, dtm_path) -> np.ndarray:
+    """Height above ground DSM − DTM as (rows, cols, 3) uint8 grey for plots (0 … 20 m)."""
+    import rasterio
+
+    with rasterio.open(dsm_path) as dsm, rasterio.open(dtm_path) as dtm:
+        height = dsm.read(1, masked=True).astype(np.float32) - dtm.read(1, masked=True)
+    grey = np.clip(np.ma.filled(height, 0.0) * (255.0 / 20.0), 0, 255).astype(np.uint8)
+    return np.repeat(grey[..., None], 3, axis=-1)
 
 
 def _service(args: argparse.Namespace) -> MissionService:
