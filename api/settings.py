@@ -14,6 +14,7 @@ from typing import Literal
 from pydantic import BaseModel, Field
 from pydantic_settings import SettingsConfigDict
 
+from mollsvc.service.patches import MAX_PATCH_RADIUS_M
 from workers.settings import WorkerSettings
 
 
@@ -32,7 +33,7 @@ class Settings(WorkerSettings):
     tokens: dict[str, Grant] = Field(default_factory=dict)
     cors_origins: list[str] = Field(default_factory=list)
     max_body_bytes: int = 16 * 1024 * 1024
-    max_patch_radius_m: float = 250.0
+    max_patch_radius_m: float = MAX_PATCH_RADIUS_M
     max_json_patch_radius_m: float = 40.0
     tile_cache_mb: int = 64
     # threads of the tile render pool (other renders wait): more than the cores only contend

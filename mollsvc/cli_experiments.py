@@ -21,6 +21,7 @@ from mollsvc.features import FeatureParams
 from mollsvc.learning import FeatureMap
 from mollsvc.plots import png_figure
 from mollsvc.service.missions import Hyperparameters, MissionService, shift_cells
+from mollsvc.service.patches import MAX_PATCH_RADIUS_M
 from mollsvc.service.scenes import ingest, register_sample_scene
 from mollsvc.sim.courses import draw_courses
 from mollsvc.sim.drive import DriveParams
@@ -217,6 +218,10 @@ def _cmd_table1(args: argparse.Namespace) -> int:
     from mollsvc.cli import UsageError
 
     experiment_hyperparameters(args, args.learner)  # bad values fail here, before any driving
+    if args.replan_hysteresis < 0 or not args.prior_cap > 0:
+        raise UsageError("--replan-hysteresis must be ≥ 0 and --prior-cap > 0")
+    if not 0 < args.patch_radius <= MAX_PATCH_RADIUS_M:
+        raise UsageError(f"--patch-radius must be in (0, {MAX_PATCH_RADIUS_M:g}] m")
     service = _service(args)
     name, world, image = _scene(args, service)
     try:
@@ -246,10 +251,9 @@ def _cmd_table1(args: argparse.Namespace) -> int:
     def log(line: str) -> None:
         print(line, file=sys.stderr, flush=True)
 
-    if args.replan_hysteresis < 0 or not args.prior_cap > 0:
-        raise UsageError("--replan-hysteresis must be ≥ 0 and --prior-cap > 0")
     params = replace(
         EXPERIMENT_DRIVE,
+        patch_radius_m=args.patch_radius,
         objective=args.objective,
         replan_hysteresis=args.replan_hysteresis,
         prior_cap=args.prior_cap,
@@ -263,6 +267,7 @@ def _cmd_table1(args: argparse.Namespace) -> int:
         "replan_hysteresis": params.replan_hysteresis,
         "prior_cap": params.prior_cap,
         "risk_z": params.risk_z,
+        "patch_radius_m": params.patch_radius_m,
         **_noise_report(args),
         **summary(results, courses),
     }
@@ -724,6 +729,12 @@ def add_experiment_commands(
         type=float,
         default=DriveParams().prior_cap,
         help="the most cost per metre a prior prediction weighs as (impassable included)",
+    )
+    p.add_argument(
+        "--patch-radius",
+        type=float,
+        default=DriveParams().patch_radius_m,
+        help=f"radius (m) of the prior patch MOLL pulls every 2 s (≤ {MAX_PATCH_RADIUS_M:g})",
     )
     p.add_argument(
         "--risk-z",

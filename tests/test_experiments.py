@@ -31,7 +31,7 @@ def test_table1_on_the_sample_scene(tmp_path, capsys):
     assert (report["component_noise"], report["confidence_sigma"]) == (True, 1.0)
     assert (report["noise_prior_n"], report["noise_prior_sigma_l"]) == (20.0, None)
     assert report["correlation_m"] == 2.0 and report["risk_z"] == 0.0
-    assert report["prior_cost"] == 48.0
+    assert report["prior_cost"] == 48.0 and report["patch_radius_m"] == 75.0
     with Image.open(out / "dubai-sample-course-0.png") as image:
         assert image.format == "PNG"
 
@@ -60,6 +60,8 @@ def test_table1_drives_missions_with_the_noise_and_confidence_it_is_given(tmp_pa
     assert "correlation_m" in capsys.readouterr().err
     assert main([*argv, "--data-dir", str(tmp_path / "other"), "--prior-cost", "3"]) == 2
     assert "prior_cost" in capsys.readouterr().err
+    assert main([*argv, "--data-dir", str(tmp_path / "other"), "--patch-radius", "300"]) == 2
+    assert "--patch-radius must be in (0, 250] m" in capsys.readouterr().err
     assert not (tmp_path / "other").exists()
 
 

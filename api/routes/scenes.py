@@ -60,7 +60,9 @@ def post_scene(
         raise SceneExists(f"scene {name!r} already exists")
     files = {k: f for k, f in zip(UPLOAD_KINDS, (image, bw, dem, dsm, dtm), strict=True) if f}
     if not files:
-        raise InvalidInput("upload at least one raster: image (colour) or bw")
+        raise InvalidInput(
+            "upload at least one raster: imagery (image, bw) or elevation (dem, dsm, dtm)"
+        )
     scene_crs = None
     if crs is not None:
         try:

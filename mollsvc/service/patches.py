@@ -10,6 +10,9 @@ from mollsvc.errors import InvalidParameters
 from mollsvc.service.missions import MissionService, Prediction
 from tiles.grid import GridSpec, transform_xy
 
+MAX_PATCH_RADIUS_M = 250.0
+"""The widest prior patch served by default (m): 500 m square, 1 M cells at 0.5 m."""
+
 
 def prior_patch(
     service: MissionService,
@@ -18,7 +21,7 @@ def prior_patch(
     y: float,
     radius_m: float,
     crs: str | None = None,
-    max_radius_m: float = 250.0,
+    max_radius_m: float = MAX_PATCH_RADIUS_M,
 ) -> tuple[Prediction, GridSpec]:
     """The square patch of scene cells covering the circle of `radius_m` around (x, y).
 
