@@ -268,6 +268,7 @@ def _cmd_table1(args: argparse.Namespace) -> int:
         "prior_cap": params.prior_cap,
         "risk_z": params.risk_z,
         "patch_radius_m": params.patch_radius_m,
+        "learner": args.learner,
         **_noise_report(args),
         **summary(results, courses),
     }
