@@ -46,20 +46,23 @@ def _scene(
     labels: str | None = None,
     name: str | None = None,
     featureset=None,
+    elevation: dict[str, str] | None = None,
 ):
     """(scene name, world, RGB image) of a labelled scene given as files (default: the
     experiment's own --image, --dem/--dsm/--dtm and --labels; without imagery or elevation
-    the bundled sample; a training scene given by `image` has no elevation). `featureset`:
+    the bundled sample; a training scene is given by `image` or `elevation`, {kind: path},
+    and `labels`). `featureset`:
     apply that feature set instead of fitting one; else the scene's features are fitted
     with --mixture-components (a scene already there must have been). The RGB image is for
     plots: the imagery, else the height above ground (DSM and DTM) or the first
     elevation raster stretched to grey."""
     from mollsvc.cli import UsageError, _parse_crs, _parse_origin
 
-    own = image is None
-    image = args.image if own else image
+    if image is None and elevation is None:  # the experiment's own scene
+        image = args.image
+        elevation = {k: getattr(args, k) for k in ELEVATION_OPTIONS if getattr(args, k)}
+    elevation = elevation or {}
     labels = labels if labels is not None else args.labels
-    elevation = {k: getattr(args, k) for k in ELEVATION_OPTIONS if own and getattr(args, k)}
     if args.mixture_components < 1:
         raise UsageError(f"--mixture-components must be ≥ 1, got {args.mixture_components}")
     try:
@@ -305,9 +308,13 @@ def _cmd_learning_curve(args: argparse.Namespace) -> int:
     table = costs or DEFAULT_CLASS_COSTS
     training = []
     featureset = service.featuresets.load(fs_id)
-    for i, (image, labels) in enumerate(args.train or []):
+    scenes = [(image, None, labels) for image, labels in args.train or []]
+    scenes += [
+        (None, {"dsm": dsm, "dtm": dtm}, labels) for dsm, dtm, labels in args.train_elevation or []
+    ]
+    for i, (image, elevation, labels) in enumerate(scenes):
         train_name, train_world, _ = _scene(
-            args, service, image, labels, f"{name}-train-{i}", featureset
+            args, service, image, labels, f"{name}-train-{i}", featureset, elevation
         )
         train_features = lc.scene_features(service, train_name, fs_id)
         training.append(lc.labelled_sample(train_features, train_world, 20_000, rng))
@@ -319,7 +326,7 @@ def _cmd_learning_curve(args: argparse.Namespace) -> int:
     maps["constant"] = np.full_like(truth, np.median(truth))
     if training:
         maps["hand_trained"] = lc.hand_trained_log_cost(training, features, table, args.seed)
-        report["hand_trained_scenes"] = [img for img, _ in args.train]
+        report["hand_trained_scenes"] = [img or elev["dsm"] for img, elev, _ in scenes]
     everywhere = np.ones(world.grid.shape, bool)
     for key in ("oracle", "oracle_learner", "constant", "hand_trained"):  # levels: every cell
         report[f"{key}_mae"] = lc.mae(maps[key], truth, everywhere) if key in maps else None
@@ -761,6 +768,14 @@ def add_experiment_commands(
         metavar=("IMAGE", "LABELS"),
         help="another labelled scene (same legend and grid options) for the hand-trained "
         "baseline; repeat for more",
+    )
+    p.add_argument(
+        "--train-elevation",
+        nargs=3,
+        action="append",
+        metavar=("DSM", "DTM", "LABELS"),
+        help="another labelled scene of elevation only (e.g. a LiDAR tile) for the "
+        "hand-trained baseline; repeat for more",
     )
     p.add_argument("--minutes", type=float, default=10.0, help="driving time (min)")
     _learner_option(p)

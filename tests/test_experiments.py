@@ -285,3 +285,30 @@ def test_table1_on_a_lidar_scene_of_elevation_only(tmp_path, capsys, shared_data
         assert image.format == "PNG"
     assert main([*argv[:6], "--dsm", argv[7]]) == 2  # elevation without labels
     assert "needs --labels and --legend" in capsys.readouterr().err
+
+
+def test_learning_curve_on_lidar_with_a_hand_trained_baseline_from_other_tiles(
+    tmp_path, capsys, shared_data
+):
+    """--train-elevation gives the hand-trained baseline scenes of elevation only (here
+    another IGN LiDAR HD tile), ingested in the target's feature space."""
+    folder = shared_data / "ign_lidarhd"
+
+    def tile(t: str) -> list[str]:
+        return [str(folder / f"derived_{t}_{k}_2p5m.tif") for k in ("dsm", "dtm", "cls")]
+
+    dsm, dtm, labels = tile("0292_6833")
+    out = tmp_path / "out"
+    argv = ["experiment", "learning-curve", "--data-dir", str(tmp_path / "data")]
+    argv += ["--out", str(out), "--dsm", dsm, "--dtm", dtm, "--labels", labels]
+    argv += ["--legend", str(folder / "classes.json"), "--name", "town"]
+    argv += ["--train-elevation", *tile("0299_6802"), "--minutes", "0.3", "--every", "9"]
+    assert main(argv) == 0
+    report = json.loads((out / "town-learning-curve.json").read_text())
+    assert report["hand_trained_scenes"] == [tile("0299_6802")[0]]
+    # the village's LiDAR classes tell the town's apart far better than a constant map
+    assert 0 < report["hand_trained_mae"] < report["constant_mae"] / 2
+    scenes = MissionService.open(str(tmp_path / "data")).scenes
+    assert set(scenes.names()) == {"town", "town-train-0"}
+    assert "image" not in scenes.open("town-train-0").layers
+    assert "hand-trained MLP (1 other scenes)" in capsys.readouterr().out
