@@ -20,7 +20,7 @@ Interventions (counted, the run continues):
   (`true_cost_to_go`: a detour the true map makes worth it is progress), not improved by
   that of 1 m of road for `stuck_s` seconds — the operator moves the vehicle back to the
   pose of its best progress and shows it the true costs within `guide_radius_m`. (With a
-  perfect map the vehicle makes progress with every step it drives.)
+  perfect map and perception the vehicle makes progress with every step it drives.)
 A run that has not reached the goal after `max_time_s` ends unfinished.
 """
 
