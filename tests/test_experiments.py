@@ -12,6 +12,19 @@ from api.cli import main
 from mollsvc.service.missions import MissionService
 
 
+def lidar_tile(shared_data, tile: str) -> tuple[str, str, str]:
+    """DSM, DTM and class raster of an IGN LiDAR HD tile gridded at 2.5 m."""
+    folder = shared_data / "ign_lidarhd"
+    return tuple(str(folder / f"derived_{tile}_{k}_2p5m.tif") for k in ("dsm", "dtm", "cls"))
+
+
+def lidar_scene(shared_data, tile: str) -> list[str]:
+    """The options giving an IGN LiDAR HD tile as a labelled scene of elevation only."""
+    dsm, dtm, labels = lidar_tile(shared_data, tile)
+    legend = str(shared_data / "ign_lidarhd" / "classes.json")
+    return ["--dsm", dsm, "--dtm", dtm, "--labels", labels, "--legend", legend]
+
+
 def dubai_grid(shared_data) -> list[str]:
     """The Dubai legend and the grid to assign to its (not georeferenced) images."""
     legend = str(shared_data / "dubai" / "legend.json")
@@ -251,30 +264,10 @@ def test_table1_on_a_lidar_scene_of_elevation_only(tmp_path, capsys, shared_data
     """A georeferenced LiDAR class raster with its DSM and DTM, no imagery: the scene is
     ingested from the elevation, the classes get the default table's LiDAR costs, and the
     course plot is drawn on the DSM."""
-    folder = shared_data / "ign_lidarhd"
     out = tmp_path / "out"
-    argv = [
-        "experiment",
-        "table1",
-        "--data-dir",
-        str(tmp_path / "data"),
-        "--out",
-        str(out),
-        "--dsm",
-        str(folder / "derived_0292_6833_dsm_2p5m.tif"),
-        "--dtm",
-        str(folder / "derived_0292_6833_dtm_2p5m.tif"),
-        "--labels",
-        str(folder / "derived_0292_6833_cls_2p5m.tif"),
-        "--legend",
-        str(folder / "classes.json"),
-        "--courses",
-        "1",
-        "--min-distance",
-        "60",
-        "--max-distance",
-        "100",
-    ]
+    argv = ["experiment", "table1", "--data-dir", str(tmp_path / "data"), "--out", str(out)]
+    lidar = lidar_scene(shared_data, "0292_6833")
+    argv += [*lidar, "--courses", "1", "--min-distance", "60", "--max-distance", "100"]
     assert main(argv) == 0
     report = json.loads((out / "table1.json").read_text())
     assert report["scene"] == "derived_0292_6833_dsm_2p5m"
@@ -283,7 +276,7 @@ def test_table1_on_a_lidar_scene_of_elevation_only(tmp_path, capsys, shared_data
     assert {"dsm", "dtm"} <= set(scene.layers) and "image" not in scene.layers
     with Image.open(out / "derived_0292_6833_dsm_2p5m-course-0.png") as image:
         assert image.format == "PNG"
-    assert main([*argv[:6], "--dsm", argv[7]]) == 2  # elevation without labels
+    assert main([*argv[:6], *lidar[:2]]) == 2  # elevation without labels
     assert "needs --labels and --legend" in capsys.readouterr().err
 
 
@@ -292,20 +285,14 @@ def test_learning_curve_on_lidar_with_a_hand_trained_baseline_from_other_tiles(
 ):
     """--train-elevation gives the hand-trained baseline scenes of elevation only (here
     another IGN LiDAR HD tile), ingested in the target's feature space."""
-    folder = shared_data / "ign_lidarhd"
-
-    def tile(t: str) -> list[str]:
-        return [str(folder / f"derived_{t}_{k}_2p5m.tif") for k in ("dsm", "dtm", "cls")]
-
-    dsm, dtm, labels = tile("0292_6833")
+    village = lidar_tile(shared_data, "0299_6802")
     out = tmp_path / "out"
     argv = ["experiment", "learning-curve", "--data-dir", str(tmp_path / "data")]
-    argv += ["--out", str(out), "--dsm", dsm, "--dtm", dtm, "--labels", labels]
-    argv += ["--legend", str(folder / "classes.json"), "--name", "town"]
-    argv += ["--train-elevation", *tile("0299_6802"), "--minutes", "0.3", "--every", "9"]
+    argv += ["--out", str(out), *lidar_scene(shared_data, "0292_6833"), "--name", "town"]
+    argv += ["--train-elevation", *village, "--minutes", "0.3", "--every", "9"]
     assert main(argv) == 0
     report = json.loads((out / "town-learning-curve.json").read_text())
-    assert report["hand_trained_scenes"] == [tile("0299_6802")[0]]
+    assert report["hand_trained_scenes"] == [village[0]]
     # the village's LiDAR classes tell the town's apart far better than a constant map
     assert 0 < report["hand_trained_mae"] < report["constant_mae"] / 2
     scenes = MissionService.open(str(tmp_path / "data")).scenes

@@ -92,10 +92,9 @@ def raw_features(block: BlockInputs, params: FeatureParams, resolution_m: float)
             if ab is not None:
                 out += [window_mean_std(band, size)[0] for band in ab]
     ground = next((e for e in (block.dtm, block.dem, block.dsm) if e is not None), None)
-    surface = next((e for e in (block.dsm, block.dem, block.dtm) if e is not None), None)
     if ground is not None:
         out.append(slope_degrees(ground, resolution_m))
-        out.append(roughness(surface, window))
+        out.append(roughness(_surface(block), window))
     if block.dsm is not None and block.dtm is not None:
         out.append(height_above_ground(block.dsm, block.dtm))
     return np.stack(out).astype(np.float32, copy=False)
@@ -111,10 +110,15 @@ def texture_layer(block: BlockInputs) -> np.ndarray:
         return grey_intensity(block.rgb[:3])
     if block.dsm is not None and block.dtm is not None:
         return height_above_ground(block.dsm, block.dtm)
-    surface = next((e for e in (block.dsm, block.dem, block.dtm) if e is not None), None)
+    surface = _surface(block)
     if surface is None:
         raise ValueError("features need imagery or elevation")
     return surface
+
+
+def _surface(block: BlockInputs) -> np.ndarray | None:
+    """The surface elevation (m): DSM, else DEM, else DTM; None without elevation."""
+    return next((e for e in (block.dsm, block.dem, block.dtm) if e is not None), None)
 
 
 def feature_stack(raw: np.ndarray, featureset: FeatureSet) -> np.ndarray:

@@ -603,7 +603,7 @@ class MissionService:
             example_weight=correlated_example_weight(
                 self.scenes.open(record.scene).grid.resolution, hyper.correlation_m
             ),
-            prior_mean=0.0 if hyper.prior_cost is None else math.log(hyper.prior_cost),
+            prior_mean=0.0 if hyper.prior_cost is None else float(to_log_cost(hyper.prior_cost)),
             constant_weights=fmap.constant_weights(),
         )
         model.posterior()
