@@ -32,24 +32,30 @@ def encode_patch(
     crs: str | None,
     fmt: str,
     scale: str,
+    step: int = 1,
 ) -> tuple[bytes, str, dict[str, str]]:
-    """(body, media type, headers) of the patch.
+    """(body, media type, headers) of the patch, one pixel per `step`×`step` scene cells
+    (the prediction at the block's cell (step // 2, step // 2); radius ≤ step ·
+    max_patch_radius_m).
 
     npy: float16 (3, rows, cols) = [cost, sigma, confident] with NaN where no data, or with
     scale=occupancy|nav2 one integer array (rows, cols); tif: georeferenced bands; json:
-    nested lists (radius ≤ max_json_patch_radius_m). Headers: X-Transform (GDAL geotransform
+    nested lists (radius / step ≤ max_json_patch_radius_m). Headers: X-Transform (GDAL geotransform
     of the patch in the scene CRS), X-CRS, X-Model-Version.
     """
     if fmt not in FORMATS:
         raise InvalidParameters(f"unknown format {fmt!r}; accepted: {', '.join(FORMATS)}")
     if scale not in SCALES:
         raise InvalidParameters(f"unknown scale {scale!r}; accepted: {', '.join(SCALES)}")
-    if fmt == "json" and radius > settings.max_json_patch_radius_m:
+    if fmt == "json" and radius / step > settings.max_json_patch_radius_m:
         raise InvalidParameters(
-            f"format=json is for radius ≤ {settings.max_json_patch_radius_m:g} m; use npy or tif"
+            f"format=json is for radius ≤ {settings.max_json_patch_radius_m:g} m × step; "
+            "use npy or tif"
         )
     with service.precedence.urgent():  # sample batches pause meanwhile
-        pred, grid = prior_patch(service, mission, x, y, radius, crs, settings.max_patch_radius_m)
+        pred, grid = prior_patch(
+            service, mission, x, y, radius, crs, settings.max_patch_radius_m, step
+        )
         return _encode(pred, grid, fmt, scale)
 
 

@@ -4,7 +4,7 @@
   validation and idempotency); the counts (or {"batch_id", "error"}) are published on
   `mollsvc/@v1/missions/{m}/counts`;
 - queryable `mollsvc/@v1/missions/*/prior` with parameters x, y, radius, crs, format,
-  scale as for GET …/prior; the reply payload holds the same bytes as the HTTP body, its
+  scale, step as for GET …/prior; the reply payload holds the same bytes as the HTTP body, its
   encoding the media type; errors reply with {"detail": …}.
 Runs in peer mode, listening on `zenoh_listen` (and connecting to `zenoh_connect`).
 """
@@ -102,6 +102,7 @@ class ZenohBridge:
                 params.get("crs") or None,
                 params.get("format") or "npy",
                 params.get("scale") or "cost",
+                int(params.get("step") or 1),
             )
             query.reply(query.key_expr, body, encoding=zenoh.Encoding(media))
         except (MollsvcError, ValueError, TypeError) as exc:

@@ -186,6 +186,48 @@ def test_radius_beyond_the_maximum_is_422(client, trained) -> None:
     assert "radius" in r.json()["detail"]
 
 
+def test_a_coarse_patch_is_the_full_patch_at_its_blocks_centre_cells(client, trained) -> None:
+    full = _patch(client, trained, "npy")
+    coarse = _patch(client, trained, "npy", step=4)
+    assert coarse.status_code == 200, coarse.text
+    a, b = (np.load(io.BytesIO(r.content)).astype(np.float32) for r in (full, coarse))
+    grid = client.app.state.service.scenes.open("dubai-sample").grid
+    origin = []
+    for r in (full, coarse):
+        gt = [float(v) for v in r.headers["X-Transform"].split(",")]
+        origin.append(
+            (round((grid.transform.f - gt[3]) / 0.5), round((gt[0] - grid.transform.c) / 0.5))
+        )
+        assert gt[1] == (0.5 if r is full else 2.0) and gt[5] == -gt[1]
+    (fr, fc), (cr, cc) = origin
+    assert cr % 4 == 0 and cc % 4 == 0  # on the scene's lattice of 4 × 4 blocks
+    assert cr <= fr < cr + 4 and cc <= fc < cc + 4  # covering the full patch
+    assert (cr + 4 * b.shape[1] >= fr + a.shape[1]) and (cc + 4 * b.shape[2] >= fc + a.shape[2])
+    # each coarse pixel is the full patch's value at its block's cell (2, 2)
+    rows, cols = cr + 2 + 4 * np.arange(b.shape[1]) - fr, cc + 2 + 4 * np.arange(b.shape[2]) - fc
+    ri, ci = np.flatnonzero((rows >= 0) & (rows < a.shape[1])), np.flatnonzero(cols < a.shape[2])
+    ci = ci[cols[ci] >= 0]
+    assert len(ri) >= 19 and len(ci) >= 19
+    np.testing.assert_array_equal(b[:, ri][:, :, ci], a[:, rows[ri]][:, :, cols[ci]])
+    with MemoryFile(_patch(client, trained, "tif", step=4).content) as mem, mem.open() as ds:
+        assert ds.shape == b.shape[1:]
+        assert ds.transform.to_gdal() == tuple(
+            float(v) for v in coarse.headers["X-Transform"].split(",")
+        )
+        np.testing.assert_allclose(ds.read(1), b[0], rtol=2e-3)
+
+
+def test_a_coarse_patch_may_reach_as_far_as_it_holds_no_more_cells(client, trained) -> None:
+    assert _patch(client, trained, "npy", radius=600).status_code == 422
+    r = _patch(client, trained, "npy", radius=600, step=4)  # ≤ 4 × 250 m
+    assert r.status_code == 200, r.text
+    rows, cols = np.load(io.BytesIO(r.content)).shape[1:]
+    assert rows == cols and 600 <= rows <= 601  # 1200 m / (4 × 0.5 m), snapped outward
+    too_far = _patch(client, trained, "npy", radius=1200, step=4)
+    assert too_far.status_code == 422 and "1000" in too_far.json()["detail"]
+    assert _patch(client, trained, "npy", step=0).status_code == 422
+
+
 def test_nav2_scale_is_the_documented_log_compression(client, trained) -> None:
     cost = np.load(io.BytesIO(_patch(client, trained, "npy").content)).astype(np.float32)
     levels = np.load(io.BytesIO(_patch(client, trained, "npy", scale="nav2").content))

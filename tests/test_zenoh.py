@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import socket
 import threading
@@ -64,15 +65,17 @@ def test_batches_over_zenoh_count_like_http_and_patches_are_the_same_bytes(bridg
     for z, h in zip(counts[:4], http_results, strict=True):
         for key in ("received", "accepted", "ignored_range", "new_cells", "replaced", "averaged"):
             assert z[key] == h[key]
-    params = "x=318650;y=2777350;radius=20;format=npy"
-    replies = list(session.get(f"{PREFIX}/{via_zenoh}/prior?{params}", timeout=20))
-    assert replies and replies[0].ok is not None
-    zbytes = replies[0].ok.payload.to_bytes()
-    http = client.get(
-        f"/missions/{via_http}/prior",
-        params={"x": 318650, "y": 2777350, "radius": 20, "format": "npy"},
-    )
-    assert zbytes == http.content
+    for step in (1, 4):  # the full patch, and a coarse one of 4 × 4 cells a pixel
+        params = f"x=318650;y=2777350;radius=20;format=npy;step={step}"
+        replies = list(session.get(f"{PREFIX}/{via_zenoh}/prior?{params}", timeout=20))
+        assert replies and replies[0].ok is not None
+        zbytes = replies[0].ok.payload.to_bytes()
+        http = client.get(
+            f"/missions/{via_http}/prior",
+            params={"x": 318650, "y": 2777350, "radius": 20, "format": "npy", "step": step},
+        )
+        assert zbytes == http.content
+        assert np.load(io.BytesIO(zbytes)).shape[1] == 80 // step  # 40 m at 0.5 m cells
 
 
 def test_bad_query_replies_with_an_error(bridge) -> None:

@@ -122,6 +122,16 @@ class GridSpec:
             self.crs, self.window_transform(window), int(window.width), int(window.height)
         )
 
+    def coarsened(self, factor: int) -> GridSpec:
+        """The grid of factor×factor blocks of this grid's pixels from its origin (sizes
+        rounded up: the last block may reach past the edge)."""
+        return GridSpec(
+            self.crs,
+            self.transform @ Affine.scale(factor),
+            -(-self.width // factor),
+            -(-self.height // factor),
+        )
+
     def blocks(self, size: int, halo: int = 0) -> Iterator[tuple[Window, Window]]:
         """Tile the grid into `size`-px blocks: yields (core window, core window grown by `halo`).
 

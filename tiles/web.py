@@ -101,10 +101,7 @@ def overview_grid(grid: GridSpec, level: int | None) -> GridSpec:
     factors = overview_factors(grid.width, grid.height)
     if not 0 <= level < len(factors):
         raise ValueError(f"scene has overview levels 0–{len(factors) - 1}, not {level}")
-    f = factors[level]
-    return GridSpec(
-        grid.crs, grid.transform @ Affine.scale(f), -(-grid.width // f), -(-grid.height // f)
-    )
+    return grid.coarsened(factors[level])
 
 
 def overview_level(grid: GridSpec, resolution: float) -> int | None:

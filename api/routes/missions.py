@@ -206,6 +206,15 @@ def get_prior(
         Literal["cost", "occupancy", "nav2"],
         Query(description="cost (float), or integer planner scales (see README)"),
     ] = "cost",
+    step: Annotated[
+        int,
+        Query(
+            ge=1,
+            description="scene cells per pixel along each axis: a coarse patch, each pixel the "
+            "prediction at its block's cell (step // 2, step // 2); radius up to step × the "
+            "widest full-resolution patch",
+        ),
+    ] = 1,
 ) -> Response:
     """The vehicle's patch on the scene grid around (x, y): cost, σ_p and confidence.
 
@@ -214,7 +223,7 @@ def get_prior(
     geotransform, scene CRS), X-CRS, X-Model-Version. tif: georeferenced bands.
     """
     body, media, headers = encode_patch(
-        service, settings, mission, x, y, radius, crs, format, scale
+        service, settings, mission, x, y, radius, crs, format, scale, step
     )
     return Response(body, media_type=media, headers=headers)
 

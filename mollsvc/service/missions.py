@@ -612,10 +612,15 @@ class MissionService:
         return model
 
     def predict(
-        self, mission_id: str, window: Window, record: MissionRecord | None = None
+        self,
+        mission_id: str,
+        window: Window,
+        record: MissionRecord | None = None,
+        step: int = 1,
     ) -> Prediction:
-        """Prior cost, σ_p and confidence on a window of the scene grid (any position);
-        `record` (the mission as just read) saves a store query."""
+        """Prior cost, σ_p and confidence on a window of the scene grid (any position),
+        one value per `step`×`step` block of cells (see `predict_window`); `record` (the
+        mission as just read) saves a store query."""
         record = record or self.mission(mission_id)
         scene = self.scenes.open(record.scene)
         model = self.model(record)
@@ -628,6 +633,7 @@ class MissionService:
             self.hyper(record).confidence_sigma,
             record.version,
             self.feature_map(record),
+            step,
         )
 
     # --- what the vehicle did (GeoJSON, lon/lat WGS84 per RFC 7946) -----------------------
@@ -807,13 +813,35 @@ def predict_window(
     confidence_sigma: float,
     version: int,
     fmap: FeatureMap,
+    step: int = 1,
 ) -> Prediction:
     """Prediction on `window` of the scene grid, features read through the paging cache;
-    `fmap`: stack rows → what the model's weights multiply."""
+    `fmap`: stack rows → what the model's weights multiply.
+
+    step > 1: a coarse prediction, one value per block of step×step cells from the
+    window's origin (the prediction at the block's cell (step // 2, step // 2)), for
+    ceil(rows / step) × ceil(cols / step) blocks; the returned window is the cells those
+    blocks cover (the window rounded up to whole blocks).
+    """
+    if step < 1:
+        raise InvalidParameters(f"step must be a whole number of cells ≥ 1, got {step}")
     d_row, d_col = shift_cells(*offset, scene.grid.resolution)
-    shifted = Window(window.col_off + d_col, window.row_off + d_row, window.width, window.height)
     reader = scene.reader(feature_layer_name(featureset_id))
-    mu, sigma, valid = predict_stack(model, reader, shifted, fmap)
+    if step == 1:
+        shifted = Window(
+            window.col_off + d_col, window.row_off + d_row, window.width, window.height
+        )
+        mu, sigma, valid = predict_stack(model, reader, shifted, fmap)
+    else:
+        n_rows, n_cols = -(-int(window.height) // step), -(-int(window.width) // step)
+        window = Window(window.col_off, window.row_off, n_cols * step, n_rows * step)
+        rows = int(window.row_off) + d_row + step // 2 + step * np.arange(n_rows)
+        cols = int(window.col_off) + d_col + step // 2 + step * np.arange(n_cols)
+        rr, cc = np.meshgrid(rows, cols, indexing="ij")
+        mu, sigma, valid = (
+            a.reshape(n_rows, n_cols)
+            for a in predict_cells(model, reader, rr.ravel(), cc.ravel(), fmap)
+        )
     cost = np.where(valid, from_log_cost(mu), np.nan).astype(np.float32)
     sigma = np.where(valid, sigma, np.nan).astype(np.float32)
     return Prediction(window, cost, sigma, valid & (sigma < confidence_sigma), version, mu)
@@ -844,6 +872,21 @@ def predict_stack(
         sigma = sigma if return_std else None
     mu = mu.astype(np.float32, copy=False)
     return mu, (None if sigma is None else sigma.astype(np.float32, copy=False)), valid
+
+
+def predict_cells(
+    model: BayesianLinearModel | FrozenModel,
+    reader: RasterReader,
+    rows: np.ndarray,
+    cols: np.ndarray,
+    fmap: FeatureMap,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """μ and σ_p of ln cost (n,) float32 and validity at cells (rows, cols) (n,) of a
+    feature-stack reader (cells outside it are invalid)."""
+    values = reader.gather(rows, cols)
+    valid = ~np.ma.getmaskarray(values)[:, fmap.bands].any(axis=1)
+    mu, sigma = model.predict(np.ascontiguousarray(fmap(np.ma.getdata(values))))
+    return mu.astype(np.float32, copy=False), sigma.astype(np.float32, copy=False), valid
 
 
 def stored_features(

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from rasterio.windows import Window
 
 from mollsvc.errors import InvalidParameters
 from mollsvc.service.missions import MissionService, Prediction
@@ -22,16 +23,24 @@ def prior_patch(
     radius_m: float,
     crs: str | None = None,
     max_radius_m: float = MAX_PATCH_RADIUS_M,
+    step: int = 1,
 ) -> tuple[Prediction, GridSpec]:
     """The square patch of scene cells covering the circle of `radius_m` around (x, y).
 
     (x, y) in `crs` (default the scene's); returns the prediction and the patch's grid
-    (scene CRS, the window's transform). Cells outside the scene come back as NaN cost.
+    (scene CRS; pixels of `step`×`step` scene cells on the lattice of such blocks from
+    the scene's origin, each the prediction at its block's cell (step // 2, step // 2)).
+    A coarse patch may reach `step` times as far as a full-resolution one (radius ≤ step ·
+    max_radius_m): it holds no more cells. Cells outside the scene come back as NaN cost.
     """
     if not (math.isfinite(x) and math.isfinite(y)):
         raise InvalidParameters("x and y must be finite numbers")
-    if not (0 < radius_m <= max_radius_m):
-        raise InvalidParameters(f"radius must be in (0, {max_radius_m:g}] m, got {radius_m:g}")
+    if isinstance(step, bool) or not isinstance(step, int) or step < 1:
+        raise InvalidParameters(f"step must be a whole number of cells ≥ 1, got {step!r}")
+    widest = max_radius_m * step
+    if not (0 < radius_m <= widest):
+        what = "" if step == 1 else f" at step {step} ({step} × {max_radius_m:g} m)"
+        raise InvalidParameters(f"radius must be in (0, {widest:g}] m{what}, got {radius_m:g}")
     record = service.mission(mission_id)
     grid = service.scenes.open(record.scene).grid
     sx, sy = transform_xy(np.array([x]), np.array([y]), crs or grid.crs, grid.crs)
@@ -42,4 +51,13 @@ def prior_patch(
             f"({x:g}, {y:g}) is more than {radius_m:g} m outside scene {record.scene!r}"
         )
     window = grid.window_for_bounds(cx - radius_m, cy - radius_m, cx + radius_m, cy + radius_m)
-    return service.predict(mission_id, window, record), grid.window_grid(window)
+    if step > 1:  # on the lattice of step×step blocks from the scene's origin
+        col0, row0 = (int(window.col_off) // step) * step, (int(window.row_off) // step) * step
+        window = Window(
+            col0,
+            row0,
+            int(window.col_off + window.width) - col0,
+            int(window.row_off + window.height) - row0,
+        )
+    pred = service.predict(mission_id, window, record, step)
+    return pred, grid.window_grid(pred.window).coarsened(step)
