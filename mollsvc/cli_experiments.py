@@ -217,6 +217,22 @@ def _drive_moll(
     )
 
 
+def _check_far_patch(args: argparse.Namespace) -> None:
+    """--far-radius/--far-resolution/--far-every: a coarse patch the service serves (its
+    radius at most MAX_PATCH_RADIUS_M per scene cell of its pixels, checked with the scene)."""
+    from mollsvc.cli import UsageError
+
+    if args.far_radius < 0:
+        raise UsageError("--far-radius must be ≥ 0 m (0: no far patch)")
+    if args.far_radius and not (args.far_resolution > 0 and args.far_every > 0):
+        raise UsageError("--far-resolution and --far-every must be > 0")
+    if args.far_radius and args.far_radius <= args.patch_radius:
+        raise UsageError(
+            f"--far-radius ({args.far_radius:g} m) must exceed --patch-radius "
+            f"({args.patch_radius:g} m): the near patch overrides the far one"
+        )
+
+
 def _cmd_table1(args: argparse.Namespace) -> int:
     from mollsvc.cli import UsageError
 
@@ -225,8 +241,16 @@ def _cmd_table1(args: argparse.Namespace) -> int:
         raise UsageError("--replan-hysteresis must be ≥ 0 and --prior-cap > 0")
     if not 0 < args.patch_radius <= MAX_PATCH_RADIUS_M:
         raise UsageError(f"--patch-radius must be in (0, {MAX_PATCH_RADIUS_M:g}] m")
+    _check_far_patch(args)
     service = _service(args)
     name, world, image = _scene(args, service)
+    far_step = max(1, round(args.far_resolution / world.grid.resolution))
+    if args.far_radius > MAX_PATCH_RADIUS_M * far_step:
+        raise UsageError(
+            f"--far-radius must be ≤ {MAX_PATCH_RADIUS_M * far_step:g} m at "
+            f"{far_step * world.grid.resolution:g} m pixels ({MAX_PATCH_RADIUS_M:g} m per "
+            "scene cell of a pixel)"
+        )
     try:
         courses = draw_courses(
             world,
@@ -257,6 +281,9 @@ def _cmd_table1(args: argparse.Namespace) -> int:
     params = replace(
         EXPERIMENT_DRIVE,
         patch_radius_m=args.patch_radius,
+        far_radius_m=args.far_radius,
+        far_resolution_m=args.far_resolution,
+        far_every_s=args.far_every,
         objective=args.objective,
         replan_hysteresis=args.replan_hysteresis,
         prior_cap=args.prior_cap,
@@ -271,6 +298,9 @@ def _cmd_table1(args: argparse.Namespace) -> int:
         "prior_cap": params.prior_cap,
         "risk_z": params.risk_z,
         "patch_radius_m": params.patch_radius_m,
+        "far_radius_m": params.far_radius_m,
+        "far_resolution_m": params.far_resolution_m,
+        "far_every_s": params.far_every_s,
         "learner": args.learner,
         **_noise_report(args),
         **summary(results, courses),
@@ -743,6 +773,25 @@ def add_experiment_commands(
         type=float,
         default=DriveParams().patch_radius_m,
         help=f"radius (m) of the prior patch MOLL pulls every 2 s (≤ {MAX_PATCH_RADIUS_M:g})",
+    )
+    p.add_argument(
+        "--far-radius",
+        type=float,
+        default=DriveParams().far_radius_m,
+        help="radius (m) of a coarse prior patch pulled before the near one, so the planner "
+        "sees the prior beyond it (0: none)",
+    )
+    p.add_argument(
+        "--far-resolution",
+        type=float,
+        default=DriveParams().far_resolution_m,
+        help="pixel size (m) of the far patch (rounded to whole scene cells)",
+    )
+    p.add_argument(
+        "--far-every",
+        type=float,
+        default=DriveParams().far_every_s,
+        help="seconds of driving between far-patch pulls",
     )
     p.add_argument(
         "--risk-z",

@@ -13,7 +13,7 @@ from mollsvc.service.scenes import register_sample_scene
 from mollsvc.sim.courses import DRIVABLE_MAX_COST, draw_courses
 from mollsvc.sim.drive import DriveParams, drive
 from mollsvc.sim.perception import Perception, Sensor
-from mollsvc.sim.planner import PlanningMap, block_max, plan_weight
+from mollsvc.sim.planner import PlanningMap, PriorPatch, block_max, plan_weight
 from mollsvc.sim.transport import InProcessClient
 from mollsvc.sim.world import LETHAL_COST, load_classes, sample_world
 from tests.api_helpers import truth_cost
@@ -177,7 +177,7 @@ def test_the_prior_weighs_as_its_expected_weight_with_the_chance_of_a_lethal_cel
     pmap = PlanningMap(world.grid, 1)
     mu = np.log(np.array([[48.0, 48.0], [20000.0, 20000.0]], np.float32))
     sigma = np.array([[0.5, 0.5], [0.5, 2.0]], np.float32)
-    pmap.set_prior(0, 0, mu, sigma, np.ones((2, 2), bool))
+    pmap.set_prior(PriorPatch(0, 0, mu, sigma, np.ones((2, 2), bool)))
     from scipy.stats import norm
 
     p = norm.sf(np.log(pmap.blocked_above), mu.astype(np.float64), sigma.astype(np.float64))
@@ -192,7 +192,7 @@ def test_a_prior_cap_bounds_what_a_prediction_weighs(setup):
     pmap = PlanningMap(world.grid, 1, prior_cap=1000.0)
     mu = np.log(np.array([[48.0, 5000.0], [20000.0, 60000.0]], np.float32))
     sigma = np.full((2, 2), 0.5, np.float32)
-    pmap.set_prior(0, 0, mu, sigma, np.ones((2, 2), bool))
+    pmap.set_prior(PriorPatch(0, 0, mu, sigma, np.ones((2, 2), bool)))
     from scipy.stats import norm
 
     p = norm.sf(np.log(pmap.blocked_above), mu.astype(np.float64), sigma.astype(np.float64))
@@ -270,3 +270,46 @@ def test_a_detour_the_true_map_makes_worth_it_is_progress(shared_data):
             best, since = d, i
         longest = max(longest, i - since)
     assert longest / params.tick_hz > params.stuck_s  # distance would have counted it stuck
+
+
+def test_a_far_patch_is_pulled_before_the_near_one_and_reaches_the_planning_map(setup, course):
+    service, scene, world = setup
+    pulls: list[tuple[float, PriorPatch]] = []
+
+    class Recording(InProcessClient):
+        def prior(self, x, y, radius_m, step=1):
+            patch = super().prior(x, y, radius_m, step)
+            pulls.append((radius_m, patch))
+            return patch
+
+    params = DriveParams(max_time_s=30.0, far_radius_m=200.0, far_resolution_m=2.0)
+    client = Recording(service, service.create_mission(scene).id)
+    drive(world, course.start, course.goal, "moll", client=client, params=params)
+    # every 10 s a far pull (4 × 0.5 m cells a pixel) just before a near one (every 2 s)
+    assert [(r, p.step) for r, p in pulls[:3]] == [(200.0, 4), (75.0, 1), (75.0, 1)]
+    assert [i for i, (r, _) in enumerate(pulls) if r == 200.0] == [0, 6, 12]
+    far = pulls[12][1]
+    assert far.mu.shape[0] * 4 * 0.5 >= 400.0  # it reaches 200 m each way
+    # on a planning map (1 m cells), a confident far pixel weighs as its expected weight on
+    # each of the 2 × 2 planning cells it covers (closed form, as for a full patch)
+    pmap = PlanningMap(world.grid, 2)
+    pmap.set_prior(far)
+    inside = np.argwhere(far.confident)
+    inside = inside[(far.row0 + inside[:, 0] * 4 >= 0) & (far.col0 + inside[:, 1] * 4 >= 0)]
+    inside = inside[
+        (far.row0 + inside[:, 0] * 4 + 4 <= world.grid.height)
+        & (far.col0 + inside[:, 1] * 4 + 4 <= world.grid.width)
+    ]
+    assert len(inside) > 100
+    from scipy.stats import norm
+
+    mu = far.mu[inside[:, 0], inside[:, 1]].astype(np.float64)
+    sd = far.sigma[inside[:, 0], inside[:, 1]].astype(np.float64)
+    p = norm.sf(np.log(pmap.blocked_above), mu, sd)
+    expected = (1 - p) * np.clip(np.exp(mu), 16.0, pmap.blocked_above) + p * LETHAL_COST
+    i = (far.row0 + inside[:, 0] * 4) // 2
+    j = (far.col0 + inside[:, 1] * 4) // 2
+    cost = pmap.plan_cost()
+    for di in (0, 1):
+        for dj in (0, 1):
+            np.testing.assert_allclose(cost[i + di, j + dj], expected, rtol=1e-5)

@@ -37,22 +37,10 @@ from numpy.typing import NDArray
 from mollsvc.costs import COST_MIN, speed_mps
 from mollsvc.planning import cost_to_go, path_cost
 from mollsvc.sim.perception import Perception, Sensor
-from mollsvc.sim.planner import PlanningMap, block_max, plan_weight
+from mollsvc.sim.planner import PlanningMap, PriorPatch, block_max, plan_weight
 from mollsvc.sim.world import LETHAL_COST, World
 
 MODES = ("perception", "moll", "oracle")
-
-
-@dataclass(frozen=True)
-class PriorPatch:
-    """A prior on the scene grid: window origin (row0, col0); predicted ln cost μ, σ_p (ln
-    cost) and confidence (rows, cols)."""
-
-    row0: int
-    col0: int
-    mu: NDArray[np.float32]
-    sigma: NDArray[np.float32]
-    confident: NDArray[np.bool_]
 
 
 class PriorClient(Protocol):
@@ -60,7 +48,7 @@ class PriorClient(Protocol):
 
     def push(self, batch_id: str, rows: NDArray, vehicle: tuple[float, float]) -> None: ...
 
-    def prior(self, x: float, y: float, radius_m: float) -> PriorPatch: ...
+    def prior(self, x: float, y: float, radius_m: float, step: int = 1) -> PriorPatch: ...
 
 
 @dataclass(frozen=True)
@@ -69,8 +57,11 @@ class DriveParams:
     service's max range); push_every_s: how often the samples gathered since the last
     push are sent as one batch (a tick: every tick's own batch; at most prior_every_s, so
     every prior pull sees every sample sensed before it); prior_every_s / patch_radius_m:
-    the prior pulls; replan_s; replan_hysteresis: a new plan replaces the path followed
-    only if that path costs more than (1 + this) × the new plan;
+    the prior pulls; far_radius_m / far_resolution_m / far_every_s: a coarse wider patch
+    pulled just before the near one (0: none), so the planner sees the prior beyond the
+    near patch too (the near patch overrides it where both reach); replan_s;
+    replan_hysteresis: a new plan replaces the path followed only if that path costs more
+    than (1 + this) × the new plan;
     planning_resolution_m: planning cell size (a whole number of scene cells);
     default_cost: assumed where nothing is known; objective, risk_z, prior_cap: the
     planner's (`PlanningMap`); goal_radius_m; stuck_s; guide_radius_m; max_time_s."""
@@ -80,6 +71,9 @@ class DriveParams:
     push_every_s: float = 0.2
     prior_every_s: float = 2.0
     patch_radius_m: float = 75.0
+    far_radius_m: float = 0.0
+    far_resolution_m: float = 2.5
+    far_every_s: float = 10.0
     replan_s: float = 2.0
     replan_hysteresis: float = 0.25
     planning_resolution_m: float = 1.0
@@ -172,7 +166,8 @@ def drive(
     t, distance, tick = 0.0, 0.0, 0
     lethal_entries = stuck_events = replans = 0
     path: NDArray[np.float64] | None = None
-    next_plan, next_prior, next_push = 0.0, 0.0, 0.0
+    next_plan, next_prior, next_push, next_far = 0.0, 0.0, 0.0, 0.0
+    far_step = max(1, round(params.far_resolution_m / world.grid.resolution))
     unsent: list[NDArray[np.float64]] = []
     remaining = true_cost_to_go(world, pmap, goal_cell)
     step = float(plan_weight(np.array(COST_MIN), pmap.objective, pmap.blocked_above))
@@ -196,8 +191,10 @@ def drive(
                 unsent.clear()
                 next_push = t + min(params.push_every_s, params.prior_every_s) - 1e-9
             if t >= next_prior:
-                patch = client.prior(pos[0], pos[1], params.patch_radius_m)
-                pmap.set_prior(patch.row0, patch.col0, patch.mu, patch.sigma, patch.confident)
+                if params.far_radius_m > 0 and t >= next_far:
+                    pmap.set_prior(client.prior(pos[0], pos[1], params.far_radius_m, far_step))
+                    next_far = t + params.far_every_s - 1e-9
+                pmap.set_prior(client.prior(pos[0], pos[1], params.patch_radius_m))
                 next_prior = t + params.prior_every_s
         # plan
         blocked_ahead = path is not None and _blocked(pmap, path[:8])

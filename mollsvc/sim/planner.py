@@ -69,6 +69,19 @@ def plan_weight(cost: NDArray, objective: str, blocked_above: float) -> NDArray[
     return np.where(cost >= blocked_above, ratio, 1.0 / speed_mps(cost))
 
 
+@dataclass(frozen=True)
+class PriorPatch:
+    """A prior on the scene grid: window origin (row0, col0); predicted ln cost μ, σ_p (ln
+    cost) and confidence (rows, cols), each pixel a block of step×step scene cells."""
+
+    row0: int
+    col0: int
+    mu: NDArray[np.float32]
+    sigma: NDArray[np.float32]
+    confident: NDArray[np.bool_]
+    step: int = 1
+
+
 @dataclass
 class PlanningMap:
     """grid: the scene grid; factor: scene cells per planning cell along each axis;
@@ -196,18 +209,16 @@ class PlanningMap:
         self.perceived_range[ii, jj] = np.where(lethal, np.inf, 0.0)
         self.version += 1
 
-    def set_prior(
-        self,
-        row0: int,
-        col0: int,
-        mu: NDArray[np.floating],
-        sigma: NDArray[np.floating],
-        confident: NDArray[np.bool_],
-    ) -> None:
-        """A prior patch on the scene grid at (row0, col0): μ and σ_p (ln cost) and the
-        confidence mask (rows, cols). Planning cells wholly inside it take the block maximum
-        of the expected weight (see the module) where every sub-cell is confident, else lose
-        their prior."""
+    def set_prior(self, patch: PriorPatch) -> None:
+        """A prior patch on the scene grid (`PriorPatch`: μ and σ_p of ln cost and the
+        confidence mask, each pixel step×step scene cells). Planning cells wholly inside it
+        take the block maximum of the expected weight (see the module) where every sub-cell
+        is confident, else lose their prior."""
+        row0, col0, mu, sigma, confident = (
+            patch.row0,
+            patch.col0,
+            *(_cells(a, patch.step) for a in (patch.mu, patch.sigma, patch.confident)),
+        )
         f = self.factor
         i0, j0 = max(-(-row0 // f), 0), max(-(-col0 // f), 0)
         i1 = min((row0 + mu.shape[0]) // f, self.grid.height // f)
@@ -259,3 +270,8 @@ class PlanningMap:
             return least_cost_path(cost, start, goal, resolution=self.resolution).cells
         except (InvalidEndpoint, NoPath):
             return None
+
+
+def _cells(values: NDArray, step: int) -> NDArray:
+    """A patch's pixels (rows, cols) of step×step scene cells → (rows·step, cols·step)."""
+    return values if step == 1 else np.repeat(np.repeat(values, step, axis=0), step, axis=1)

@@ -12,7 +12,7 @@ from numpy.typing import NDArray
 
 from mollsvc.service.missions import MissionService, SampleBatch
 from mollsvc.service.patches import prior_patch
-from mollsvc.sim.drive import PriorPatch
+from mollsvc.sim.planner import PriorPatch
 from tiles.grid import GridSpec
 
 
@@ -27,9 +27,11 @@ class InProcessClient:
     def push(self, batch_id: str, rows: NDArray, vehicle: tuple[float, float]) -> None:
         self.service.ingest(self.mission, SampleBatch.from_rows(batch_id, rows, None, vehicle))
 
-    def prior(self, x: float, y: float, radius_m: float) -> PriorPatch:
-        p, _ = prior_patch(self.service, self.mission, x, y, radius_m)
-        return PriorPatch(int(p.window.row_off), int(p.window.col_off), p.mu, p.sigma, p.confident)
+    def prior(self, x: float, y: float, radius_m: float, step: int = 1) -> PriorPatch:
+        p, _ = prior_patch(self.service, self.mission, x, y, radius_m, step=step)
+        return PriorPatch(
+            int(p.window.row_off), int(p.window.col_off), p.mu, p.sigma, p.confident, step
+        )
 
 
 class HttpClient:
@@ -61,8 +63,8 @@ class HttpClient:
         with self._request("POST", f"/missions/{self.mission}/samples", query, buf.getvalue()):
             pass
 
-    def prior(self, x: float, y: float, radius_m: float) -> PriorPatch:
-        query = {"x": x, "y": y, "radius": radius_m, "format": "npy"}
+    def prior(self, x: float, y: float, radius_m: float, step: int = 1) -> PriorPatch:
+        query = {"x": x, "y": y, "radius": radius_m, "format": "npy", "step": step}
         with self._request("GET", f"/missions/{self.mission}/prior", query) as r:
             data = np.load(io.BytesIO(r.read()))
             gt = [float(v) for v in r.headers["X-Transform"].split(",")]
@@ -70,4 +72,5 @@ class HttpClient:
         col0 = round((gt[0] - t.c) / t.a)
         row0 = round((gt[3] - t.f) / t.e)
         mu = np.log(data[0].astype(np.float32))  # NaN where no features
-        return PriorPatch(row0, col0, mu, data[1].astype(np.float32), data[2] > 0.5)
+        step = round(gt[1] / t.a)
+        return PriorPatch(row0, col0, mu, data[1].astype(np.float32), data[2] > 0.5, step)
