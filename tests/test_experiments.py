@@ -45,6 +45,11 @@ def test_table1_on_the_sample_scene(tmp_path, capsys):
     assert (report["noise_prior_n"], report["noise_prior_sigma_l"]) == (20.0, None)
     assert report["correlation_m"] == 2.0 and report["risk_z"] == 0.0
     assert report["prior_cost"] == 48.0 and report["patch_radius_m"] == 75.0
+    assert (report["far_radius_m"], report["far_resolution_m"], report["far_every_s"]) == (
+        250.0,
+        2.5,
+        10.0,
+    )
     assert report["learner"] == "experts"  # the learner of the "moll" column
     with Image.open(out / "dubai-sample-course-0.png") as image:
         assert image.format == "PNG"
