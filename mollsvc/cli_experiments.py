@@ -161,6 +161,8 @@ def _height_grey(dsm_path, dtm_path) -> np.ndarray:
 
 
 def _service(args: argparse.Namespace) -> MissionService:
+    """The experiment's service, once the options that need no scene are checked."""
+    _check_far_patch(args)
     return MissionService.open(args.data_dir, args.database_url, args.cache_mb << 20)
 
 
@@ -200,6 +202,7 @@ def _drive_moll(
     from mollsvc.cli import UsageError
     from mollsvc.sim.learning_curve import moll_curve
 
+    _check_far_reach(args, world)
     try:
         courses = draw_courses(world, 50, seed=args.seed, min_distance_m=args.min_distance)
     except ValueError as exc:
@@ -211,26 +214,49 @@ def _drive_moll(
         courses,
         every_s=every_s,
         max_time_s=args.minutes * 60,
-        params=EXPERIMENT_DRIVE,
+        params=_with_far_patch(EXPERIMENT_DRIVE, args),
         hyper=experiment_hyperparameters(args, learner),
         references=references,
     )
 
 
 def _check_far_patch(args: argparse.Namespace) -> None:
-    """--far-radius/--far-resolution/--far-every: a coarse patch the service serves (its
-    radius at most MAX_PATCH_RADIUS_M per scene cell of its pixels, checked with the scene)."""
+    """--far-radius/--far-resolution/--far-every, before the scene is ingested."""
     from mollsvc.cli import UsageError
 
+    near = getattr(args, "patch_radius", DriveParams().patch_radius_m)
     if args.far_radius < 0:
         raise UsageError("--far-radius must be ≥ 0 m (0: no far patch)")
     if args.far_radius and not (args.far_resolution > 0 and args.far_every > 0):
         raise UsageError("--far-resolution and --far-every must be > 0")
-    if args.far_radius and args.far_radius <= args.patch_radius:
+    if args.far_radius and args.far_radius <= near:
         raise UsageError(
             f"--far-radius ({args.far_radius:g} m) must exceed --patch-radius "
-            f"({args.patch_radius:g} m): the near patch overrides the far one"
+            f"({near:g} m): the near patch overrides the far one"
         )
+
+
+def _check_far_reach(args: argparse.Namespace, world) -> None:
+    """The far patch within the service's reach on this scene: MAX_PATCH_RADIUS_M per scene
+    cell of its pixels (`mollsvc.service.patches.prior_patch`)."""
+    from mollsvc.cli import UsageError
+
+    far_step = max(1, round(args.far_resolution / world.grid.resolution))
+    if args.far_radius > MAX_PATCH_RADIUS_M * far_step:
+        raise UsageError(
+            f"--far-radius must be ≤ {MAX_PATCH_RADIUS_M * far_step:g} m at "
+            f"{far_step * world.grid.resolution:g} m pixels ({MAX_PATCH_RADIUS_M:g} m per "
+            "scene cell of a pixel)"
+        )
+
+
+def _with_far_patch(params: DriveParams, args: argparse.Namespace) -> DriveParams:
+    return replace(
+        params,
+        far_radius_m=args.far_radius,
+        far_resolution_m=args.far_resolution,
+        far_every_s=args.far_every,
+    )
 
 
 def _cmd_table1(args: argparse.Namespace) -> int:
@@ -241,16 +267,9 @@ def _cmd_table1(args: argparse.Namespace) -> int:
         raise UsageError("--replan-hysteresis must be ≥ 0 and --prior-cap > 0")
     if not 0 < args.patch_radius <= MAX_PATCH_RADIUS_M:
         raise UsageError(f"--patch-radius must be in (0, {MAX_PATCH_RADIUS_M:g}] m")
-    _check_far_patch(args)
     service = _service(args)
     name, world, image = _scene(args, service)
-    far_step = max(1, round(args.far_resolution / world.grid.resolution))
-    if args.far_radius > MAX_PATCH_RADIUS_M * far_step:
-        raise UsageError(
-            f"--far-radius must be ≤ {MAX_PATCH_RADIUS_M * far_step:g} m at "
-            f"{far_step * world.grid.resolution:g} m pixels ({MAX_PATCH_RADIUS_M:g} m per "
-            "scene cell of a pixel)"
-        )
+    _check_far_reach(args, world)
     try:
         courses = draw_courses(
             world,
@@ -279,11 +298,8 @@ def _cmd_table1(args: argparse.Namespace) -> int:
         print(line, file=sys.stderr, flush=True)
 
     params = replace(
-        EXPERIMENT_DRIVE,
+        _with_far_patch(EXPERIMENT_DRIVE, args),
         patch_radius_m=args.patch_radius,
-        far_radius_m=args.far_radius,
-        far_resolution_m=args.far_resolution,
-        far_every_s=args.far_every,
         objective=args.objective,
         replan_hysteresis=args.replan_hysteresis,
         prior_cap=args.prior_cap,
@@ -298,9 +314,7 @@ def _cmd_table1(args: argparse.Namespace) -> int:
         "prior_cap": params.prior_cap,
         "risk_z": params.risk_z,
         "patch_radius_m": params.patch_radius_m,
-        "far_radius_m": params.far_radius_m,
-        "far_resolution_m": params.far_resolution_m,
-        "far_every_s": params.far_every_s,
+        **_far_report(args),
         "learner": args.learner,
         **_noise_report(args),
         **summary(results, courses),
@@ -364,6 +378,7 @@ def _cmd_learning_curve(args: argparse.Namespace) -> int:
     report.update(
         learner=args.learner,
         **_noise_report(args),
+        **_far_report(args),
         mission=mission,
         times_s=curve.times_s,
         moll_mae=curve.moll_mae,
@@ -475,6 +490,7 @@ def _cmd_alignment(args: argparse.Namespace) -> int:
     report = {
         "scene": name,
         "driving_s_per_run": args.minutes * 60,
+        **_far_report(args),
         **shifted,
         "imposed_on_cells_m": imposed.tolist(),
         "inherent_offset_m": inherent.round(4).tolist(),
@@ -539,7 +555,8 @@ def _cmd_feature_selection(args: argparse.Namespace) -> int:
     features = lc.scene_features(service, name, record.featureset_id)
     truth = to_log_cost(world.cost)
     unsensed = ~curve.sensed
-    report: dict = {"scene": name, "mission": mission, "examples": len(y), "models": {}}
+    report: dict = {"scene": name, "mission": mission, "examples": len(y), **_far_report(args)}
+    report["models"] = {}
     for label, cols in (("full", names), ("ard", kept)):
         idx = [names.index(c) for c in cols]
         alpha = hyper.alpha if not isinstance(hyper.alpha, list) else float(np.mean(hyper.alpha))
@@ -621,6 +638,15 @@ def experiment_hyperparameters(
         # …and with a prior mean of 0; --prior-cost 0 asks for that too
         prior_cost=defaults.prior_cost if not prior_cost or learner == "seed" else prior_cost,
     )
+
+
+def _far_report(args: argparse.Namespace) -> dict:
+    """MOLL's far patch, for an experiment's report."""
+    return {
+        "far_radius_m": args.far_radius,
+        "far_resolution_m": args.far_resolution,
+        "far_every_s": args.far_every,
+    }
 
 
 def _noise_report(args: argparse.Namespace) -> dict:
@@ -732,9 +758,29 @@ def metres_list(text: str) -> tuple[float, ...]:
 
 
 def _course_options(p: argparse.ArgumentParser) -> None:
-    """The seeded courses and where results go: shared by every experiment."""
+    """The seeded courses, MOLL's far patch and where results go: shared by every
+    experiment."""
     p.add_argument("--seed", type=int, default=0, help="seed of the courses")
     p.add_argument("--min-distance", type=float, default=150.0, help="course length ≥ (m)")
+    p.add_argument(
+        "--far-radius",
+        type=float,
+        default=DriveParams().far_radius_m,
+        help="radius (m) of the coarse prior patch MOLL pulls before the near one, so the "
+        "planner sees the prior beyond it (0: none)",
+    )
+    p.add_argument(
+        "--far-resolution",
+        type=float,
+        default=DriveParams().far_resolution_m,
+        help="pixel size (m) of the far patch (rounded to whole scene cells)",
+    )
+    p.add_argument(
+        "--far-every",
+        type=float,
+        default=DriveParams().far_every_s,
+        help="seconds of driving between far-patch pulls",
+    )
     p.add_argument("--out", default="experiments", help="folder for JSON and plots")
 
 
@@ -773,25 +819,6 @@ def add_experiment_commands(
         type=float,
         default=DriveParams().patch_radius_m,
         help=f"radius (m) of the prior patch MOLL pulls every 2 s (≤ {MAX_PATCH_RADIUS_M:g})",
-    )
-    p.add_argument(
-        "--far-radius",
-        type=float,
-        default=DriveParams().far_radius_m,
-        help="radius (m) of a coarse prior patch pulled before the near one, so the planner "
-        "sees the prior beyond it (0: none)",
-    )
-    p.add_argument(
-        "--far-resolution",
-        type=float,
-        default=DriveParams().far_resolution_m,
-        help="pixel size (m) of the far patch (rounded to whole scene cells)",
-    )
-    p.add_argument(
-        "--far-every",
-        type=float,
-        default=DriveParams().far_every_s,
-        help="seconds of driving between far-patch pulls",
     )
     p.add_argument(
         "--risk-z",
