@@ -431,13 +431,19 @@ def _cmd_learning_curve(args: argparse.Namespace) -> int:
 
 
 def _aligned_drive(args, service: MissionService, name: str, world, shift) -> dict:
-    """Drive MOLL on `world` misregistered by `shift` (east, north m), search the shift,
-    apply it: the search result with the log-scale error on unsensed cells before and after,
-    and the evidence surface as PNG bytes."""
+    """Drive MOLL on `world` misregistered by `shift` (east, north m), search the shift
+    (again over twice the extent if the best is on the grid's border), apply it: the
+    search result with the log-scale error on unsensed cells before and after, and the
+    evidence surface as PNG bytes."""
     from rasterio.windows import Window
 
     from mollsvc.costs import to_log_cost
-    from mollsvc.service.alignment import align_mission, result_json, surface_png
+    from mollsvc.service.alignment import (
+        AlignmentRequest,
+        align_mission,
+        result_json,
+        surface_png,
+    )
     from mollsvc.sim import learning_curve as lc
     from mollsvc.sim.world import misregistered
 
@@ -455,12 +461,19 @@ def _aligned_drive(args, service: MissionService, name: str, world, shift) -> di
     before = prior_errors()
     result, base = align_mission(service, mission)
     found = result_json(result, base)
+    extents = [found["grid"]["extent_m"]]
+    if found["peak_on_border"]:  # the maximum may lie beyond the grid: search wider
+        wider = AlignmentRequest(extent_m=2 * AlignmentRequest().extent_m)
+        result, base = align_mission(service, mission, wider)
+        found = result_json(result, base)
+        extents.append(found["grid"]["extent_m"])
     service.apply_offset(mission, *found["best_offset_m"])
     after = prior_errors()
     report = {
         "mission": mission,
         "imposed_offset_m": list(shift),
         **found,
+        "searched_extents_m": extents,
         "mae_before": before["mean"],
         "mae_after": after["mean"],
         "median_error_before": before["median"],
