@@ -228,6 +228,20 @@ def test_a_coarse_patch_may_reach_as_far_as_it_holds_no_more_cells(client, train
     assert _patch(client, trained, "npy", step=0).status_code == 422
 
 
+def test_a_patch_step_is_a_whole_number_of_cells(client, trained) -> None:
+    from mollsvc.errors import InvalidParameters
+    from mollsvc.service.patches import prior_patch
+
+    service, x, y = client.app.state.service, 318650.0, 2777350.0
+    a, grid_a = prior_patch(service, trained, x, y, 20.0, step=np.int64(4))
+    b, grid_b = prior_patch(service, trained, x, y, 20.0, step=4)
+    np.testing.assert_array_equal(a.cost, b.cost)
+    assert grid_a == grid_b and grid_a.resolution == 2.0
+    for bad in (2.5, 0, True):
+        with pytest.raises(InvalidParameters, match="whole number"):
+            prior_patch(service, trained, x, y, 20.0, step=bad)
+
+
 def test_nav2_scale_is_the_documented_log_compression(client, trained) -> None:
     cost = np.load(io.BytesIO(_patch(client, trained, "npy").content)).astype(np.float32)
     levels = np.load(io.BytesIO(_patch(client, trained, "npy", scale="nav2").content))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import numbers
 
 import numpy as np
 from rasterio.windows import Window
@@ -35,8 +36,9 @@ def prior_patch(
     """
     if not (math.isfinite(x) and math.isfinite(y)):
         raise InvalidParameters("x and y must be finite numbers")
-    if isinstance(step, bool) or not isinstance(step, int) or step < 1:
+    if isinstance(step, bool) or not isinstance(step, numbers.Integral) or step < 1:
         raise InvalidParameters(f"step must be a whole number of cells ≥ 1, got {step!r}")
+    step = int(step)
     widest = max_radius_m * step
     if not (0 < radius_m <= widest):
         what = "" if step == 1 else f" at step {step} ({step} × {max_radius_m:g} m)"
