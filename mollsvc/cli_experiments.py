@@ -21,7 +21,7 @@ from mollsvc.features import FeatureParams
 from mollsvc.learning import FeatureMap
 from mollsvc.plots import png_figure
 from mollsvc.service.missions import Hyperparameters, MissionService, shift_cells
-from mollsvc.service.patches import MAX_PATCH_RADIUS_M
+from mollsvc.service.patches import MAX_PATCH_RADIUS_M, widest_radius_m
 from mollsvc.service.scenes import ingest, register_sample_scene
 from mollsvc.sim.courses import draw_courses
 from mollsvc.sim.drive import DriveParams
@@ -241,10 +241,10 @@ def _check_far_reach(args: argparse.Namespace, world) -> None:
     cell of its pixels (`mollsvc.service.patches.prior_patch`)."""
     from mollsvc.cli import UsageError
 
-    far_step = max(1, round(args.far_resolution / world.grid.resolution))
-    if args.far_radius > MAX_PATCH_RADIUS_M * far_step:
+    far_step = _with_far_patch(DriveParams(), args).far_step(world.grid.resolution)
+    if args.far_radius > widest_radius_m(far_step):
         raise UsageError(
-            f"--far-radius must be ≤ {MAX_PATCH_RADIUS_M * far_step:g} m at "
+            f"--far-radius must be ≤ {widest_radius_m(far_step):g} m at "
             f"{far_step * world.grid.resolution:g} m pixels ({MAX_PATCH_RADIUS_M:g} m per "
             "scene cell of a pixel)"
         )

@@ -16,6 +16,12 @@ MAX_PATCH_RADIUS_M = 250.0
 """The widest prior patch served by default (m): 500 m square, 1 M cells at 0.5 m."""
 
 
+def widest_radius_m(step: int, max_radius_m: float = MAX_PATCH_RADIUS_M) -> float:
+    """The widest patch of `step`×`step`-cell pixels (m): as many cells as the widest
+    full-resolution one, `max_radius_m`."""
+    return max_radius_m * step
+
+
 def prior_patch(
     service: MissionService,
     mission_id: str,
@@ -39,7 +45,7 @@ def prior_patch(
     if isinstance(step, bool) or not isinstance(step, numbers.Integral) or step < 1:
         raise InvalidParameters(f"step must be a whole number of cells ≥ 1, got {step!r}")
     step = int(step)
-    widest = max_radius_m * step
+    widest = widest_radius_m(step, max_radius_m)
     if not (0 < radius_m <= widest):
         what = "" if step == 1 else f" at step {step} ({step} × {max_radius_m:g} m)"
         raise InvalidParameters(f"radius must be in (0, {widest:g}] m{what}, got {radius_m:g}")

@@ -88,6 +88,10 @@ class DriveParams:
     guide_radius_m: float = 30.0
     max_time_s: float = 1800.0
 
+    def far_step(self, resolution_m: float) -> int:
+        """Scene cells (of `resolution_m`) per far-patch pixel along each axis."""
+        return max(1, round(self.far_resolution_m / resolution_m))
+
 
 @dataclass
 class RunResult:
@@ -169,7 +173,7 @@ def drive(
     lethal_entries = stuck_events = replans = 0
     path: NDArray[np.float64] | None = None
     next_plan, next_prior, next_push, next_far = 0.0, 0.0, 0.0, 0.0
-    far_step = max(1, round(params.far_resolution_m / world.grid.resolution))
+    far_step = params.far_step(world.grid.resolution)
     unsent: list[NDArray[np.float64]] = []
     remaining = true_cost_to_go(world, pmap, goal_cell)
     step = float(plan_weight(np.array(COST_MIN), pmap.objective, pmap.blocked_above))

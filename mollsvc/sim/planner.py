@@ -214,30 +214,19 @@ class PlanningMap:
         confidence mask, each pixel step×step scene cells). Planning cells wholly inside it
         take the block maximum of the expected weight (see the module) where every sub-cell
         is confident, else lose their prior."""
-        row0, col0, mu, sigma, confident = (
-            patch.row0,
-            patch.col0,
-            *(_cells(a, patch.step) for a in (patch.mu, patch.sigma, patch.confident)),
-        )
-        f = self.factor
+        # the weight of each patch pixel, then on its step×step scene cells
+        weight = self._expected_weight(patch.mu, patch.sigma)
+        ok = _cells(patch.confident & np.isfinite(weight), patch.step)
+        weight = _cells(weight, patch.step)
+        row0, col0, f = patch.row0, patch.col0, self.factor
         i0, j0 = max(-(-row0 // f), 0), max(-(-col0 // f), 0)
-        i1 = min((row0 + mu.shape[0]) // f, self.grid.height // f)
-        j1 = min((col0 + mu.shape[1]) // f, self.grid.width // f)
+        i1 = min((row0 + weight.shape[0]) // f, self.grid.height // f)
+        j1 = min((col0 + weight.shape[1]) // f, self.grid.width // f)
         if i1 <= i0 or j1 <= j0:
             return
         r0, c0 = i0 * f - row0, j0 * f - col0
         part = np.s_[r0 : r0 + (i1 - i0) * f, c0 : c0 + (j1 - j0) * f]
-        m, sd = mu[part].astype(np.float64), sigma[part].astype(np.float64)
-        cap = min(self.prior_cap, COST_MAX)
-        cost = np.clip(np.exp(np.minimum(m + self.risk_z * sd, math.log(COST_MAX))), COST_MIN, None)
-        p_lethal = ndtr((m - math.log(self.blocked_above)) / np.maximum(sd, 1e-6))
-        lethal = plan_weight(np.array(cap), self.objective, self.blocked_above)
-        weight = (1 - p_lethal) * plan_weight(
-            np.minimum(cost, min(np.nextafter(self.blocked_above, 0), cap)),
-            self.objective,
-            self.blocked_above,
-        ) + p_lethal * lethal
-        ok = confident[part] & np.isfinite(weight)
+        weight, ok = weight[part], ok[part]
         shape = (i1 - i0, f, j1 - j0, f)
         worst = np.where(ok, weight, 0).reshape(shape).max(axis=(1, 3))
         all_ok = ok.reshape(shape).all(axis=(1, 3))
@@ -246,6 +235,21 @@ class PlanningMap:
         before = self._effective(flat)
         self.prior[i0:i1, j0:j1] = np.where(all_ok, worst, np.nan)
         self._changed(before, self._effective(flat))
+
+    def _expected_weight(
+        self, mu: NDArray[np.floating], sigma: NDArray[np.floating]
+    ) -> NDArray[np.float64]:
+        """The planning weight of predictions N(μ, σ_p²) of ln cost (see the module)."""
+        m, sd = mu.astype(np.float64), sigma.astype(np.float64)
+        cap = min(self.prior_cap, COST_MAX)
+        cost = np.clip(np.exp(np.minimum(m + self.risk_z * sd, math.log(COST_MAX))), COST_MIN, None)
+        p_lethal = ndtr((m - math.log(self.blocked_above)) / np.maximum(sd, 1e-6))
+        lethal = plan_weight(np.array(cap), self.objective, self.blocked_above)
+        return (1 - p_lethal) * plan_weight(
+            np.minimum(cost, min(np.nextafter(self.blocked_above, 0), cap)),
+            self.objective,
+            self.blocked_above,
+        ) + p_lethal * lethal
 
     def set_prior_everywhere(self, cost: NDArray[np.floating]) -> None:
         """The whole scene's prior, all confident (the oracle: cost = the truth)."""
