@@ -172,6 +172,72 @@ def test_one_misread_neither_clears_an_obstacle_seen_many_times_nor_blocks_open_
     assert not pmap.blocked[wall] and pmap.blocked[ground]
 
 
+def _read_block(pmap: PlanningMap, block: tuple[int, int], cost: float) -> None:
+    """One reading of every scene cell of a 2×2 planning block, at 3 m."""
+    i, j = block
+    rows, cols = np.array([2 * i, 2 * i, 2 * i + 1, 2 * i + 1]), np.array([2 * j, 2 * j + 1] * 2)
+    pmap.add_perception(rows, cols, np.full(4, cost), np.full(4, 3.0))
+
+
+def test_the_oracles_prior_outweighs_a_misread_gap_and_shortens_a_misread_block(setup):
+    _, _, world = setup
+    pmap = PlanningMap(world.grid, 2)
+    pmap.set_prior_everywhere(world.cost)
+    truth = block_max(world.cost, 2, LETHAL_COST)
+    wall = tuple(np.argwhere(truth >= LETHAL_COST)[0])
+    ground = tuple(np.argwhere(truth <= 48.0)[0])
+    assert not pmap.blocked[wall]  # the prior alone never blocks a cell not seen
+    _read_block(pmap, wall, 16.0)  # one misread of each, as the first reading
+    _read_block(pmap, ground, LETHAL_COST)
+    assert pmap.blocked[wall] and not np.isfinite(pmap.plan_cost()[wall])
+    assert pmap.blocked[ground]  # one lethal reading blocks, whatever the prior …
+    _read_block(pmap, ground, 48.0)
+    assert not pmap.blocked[ground]  # … but one passable reading clears it (readings alone: 3)
+    assert pmap.prior_clamp == 5.0
+    for _ in range(3):  # 4 passable readings in all: 5 − 4 > 0, still a wall
+        _read_block(pmap, wall, 16.0)
+    assert pmap.blocked[wall]
+    _read_block(pmap, wall, 16.0)  # the 5th: the readings overturn the prior
+    assert not pmap.blocked[wall]
+    # what the operator says takes the readings alone, however sure the prior
+    pmap.mark_lethal(*pmap.centre(np.array([ground]))[0])
+    for _ in range(9):  # 10 − 9 > 0; with the prior's −2 it would be open
+        _read_block(pmap, ground, 48.0)
+    assert pmap.blocked[ground]
+
+
+def test_a_confident_prediction_takes_its_log_odds_in_readings_to_overturn(setup):
+    _, _, world = setup
+    pmap = PlanningMap(world.grid, 2)
+    # 2×2 blocks of one prediction: ln cost μ with σ_p 1, so P_L = 1 − Φ(ln 30000 − μ)
+    from scipy.stats import norm
+
+    mu = np.full((4, 4), np.log(30000.0) + 2.0, np.float32)
+    mu[:, 2:] = np.log(30000.0) - 0.7
+    pmap.set_prior(PriorPatch(0, 0, mu, np.ones((4, 4), np.float32), np.ones((4, 4), bool)))
+    sure_wall, likely_ground = (0, 0), (0, 1)
+    odds = np.log(norm.cdf([2.0, -0.7]) / norm.sf([2.0, -0.7]))  # 3.76 and −1.14 nats
+    np.testing.assert_allclose(pmap.prior_odds[:2, :2], [odds, odds], rtol=1e-5)
+    passable_reads = 0
+    while pmap.blocked[sure_wall] or passable_reads == 0:
+        _read_block(pmap, sure_wall, 48.0)
+        passable_reads += 1
+    assert passable_reads == int(np.floor(odds[0] / pmap.lethal_miss)) + 1  # 4
+    assert pmap.plan_cost()[sure_wall] == 48.0  # then the reading is the cost
+    _read_block(pmap, likely_ground, LETHAL_COST)  # 3 − 1.14 > 0
+    assert pmap.blocked[likely_ground]
+    _read_block(pmap, likely_ground, 16.0)  # 2 − 1.14 > 0
+    assert pmap.blocked[likely_ground]
+    _read_block(pmap, likely_ground, 16.0)  # 1 − 1.14 < 0
+    assert not pmap.blocked[likely_ground]
+    # the prior's floor: sure of open ground, it still speaks for less than a lethal reading
+    sure = np.full((2, 2), np.log(16.0), np.float32)
+    pmap.set_prior(PriorPatch(0, 0, sure, np.ones((2, 2), np.float32), np.ones((2, 2), bool)))
+    assert pmap.prior_odds[0, 0] == -(pmap.lethal_hit - pmap.lethal_miss)
+    with pytest.raises(ValueError, match="prior_clamp"):  # readings could not overturn it
+        PlanningMap(world.grid, 2, prior_clamp=pmap.lethal_clamp)
+
+
 def test_the_prior_weighs_as_its_expected_weight_with_the_chance_of_a_lethal_cell(setup):
     _, _, world = setup
     pmap = PlanningMap(world.grid, 1)

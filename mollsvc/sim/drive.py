@@ -302,7 +302,8 @@ def _keep(
 
 def _blocked(pmap: PlanningMap, points: NDArray[np.float64]) -> bool:
     """True if the map now says one of these points (x, y) is impassable."""
-    return any(pmap.blocked[pmap.cell_of(x, y)] for x, y in points)
+    cells = np.array([pmap.cell_of(x, y) for x, y in points], np.int64).reshape(-1, 2)
+    return bool(pmap.blocked_at(cells[:, 0] * pmap.shape[1] + cells[:, 1]).any())
 
 
 def _advance(

@@ -13,11 +13,25 @@ its scene cells' costs (conservative: one lethal scene cell blocks the block). L
    probability P_L that the cell is impassable (ln cost ≥ ln `blocked_above`) it weighs
    as an impassable prediction, otherwise as the cost exp(μ + z·σ_p) for a risk weight z;
 3. default_cost — everywhere else (what a vehicle without a prior assumes).
-Cells whose log-odds is > 0 are impassable; the prior never blocks (a prediction can be
-wrong), it only makes cells expensive — and at most `prior_cap` per metre: a prediction of
-"impassable" that is wrong costs the vehicle a detour, one that is right is confirmed by
-perception on approach, so weighing it as the lethal cost (`COST_MAX` per metre, over a
-thousand times an unknown cell's default) would send the vehicle on any detour through
+A cell seen by perception is impassable when its log-odds of impassable — the readings'
+sum plus, where the prior is confident, the prior's own log-odds ln(P_L / (1 − P_L)) — is
+> 0. The prior's log-odds is bounded to [−(`lethal_hit` − `lethal_miss`), `prior_clamp`]
+(the oracle's: those bounds). Above: a prediction sure of an obstacle is evidence that
+passable readings must outweigh (five for one predicted surely impassable), so a single
+misread at range does not open a gap in a wall the prior is sure of (measured: the
+oracle, its prior the truth, drove into dead ends through such gaps on the LiDAR town;
+README); `prior_clamp` < `lethal_clamp`, so readings can always overturn it. Below: a
+single lethal reading still blocks whatever the prior (perception's word on an obstacle
+is never outweighed by a prediction; a prediction sure of open ground outweighing one
+lethal reading let an over-confident learner circle in front of water it had predicted
+to be road, measured), but a cell predicted open is cleared by one passable reading
+after a misread instead of three. Cells the operator has told the truth of
+(`mark_lethal`, `reveal`) take the readings alone. The prior never blocks a cell
+perception has not seen (a prediction can be wrong), it only makes cells expensive — and
+at most `prior_cap` per metre: a prediction of "impassable" that is wrong costs the
+vehicle a detour, one that is right is confirmed by perception on approach, so weighing
+it as the lethal cost (`COST_MAX` per metre, over a thousand times an unknown cell's
+default) would send the vehicle on any detour through
 unknown ground up to a thousand times longer (measured on the bundled scene: MOLL wandered
 for 30 min on a course that perception alone finished in 13; README).
 
@@ -87,7 +101,9 @@ class PlanningMap:
     """grid: the scene grid; factor: scene cells per planning cell along each axis;
     risk_z: the prior's cost is exp(μ + risk_z·σ_p); prior_cap: the most a prior
     prediction weighs as (an impassable prediction included); lethal_*: the fusion's log-odds
-    steps and bound (nats)."""
+    steps and bound (nats); prior_clamp: the upper bound of the prior's log-odds (nats;
+    below lethal_clamp, so that readings can always overturn a prediction; its lower bound
+    is −(lethal_hit − lethal_miss), so that one lethal reading always blocks)."""
 
     grid: GridSpec
     factor: int
@@ -99,21 +115,36 @@ class PlanningMap:
     lethal_hit: float = 3.0
     lethal_miss: float = 1.0
     lethal_clamp: float = 10.0
+    prior_clamp: float = 5.0
     perceived: NDArray[np.float32] = field(init=False)
     perceived_range: NDArray[np.float32] = field(init=False)
     lethal_odds: NDArray[np.float32] = field(init=False)
+    """The readings' log-odds of impassable (nats) per planning cell."""
+    seen: NDArray[np.bool_] = field(init=False)
+    """Planning cells perception has read (whole) at least once."""
+    told: NDArray[np.bool_] = field(init=False)
+    """Planning cells the operator has told the truth of."""
     prior: NDArray[np.float64] = field(init=False)
     """Planning weight per metre of the prior (NaN: none)."""
+    prior_odds: NDArray[np.float32] = field(init=False)
+    """The confident prior's log-odds of impassable (nats; 0: no confident prior)."""
     version: int = 0
 
     def __post_init__(self) -> None:
         if self.objective not in OBJECTIVES:
             raise ValueError(f"objective must be one of {OBJECTIVES}")
+        if not 0 <= self.prior_clamp < self.lethal_clamp:
+            raise ValueError("prior_clamp must be ≥ 0 and below lethal_clamp")
+        if not 0 < self.lethal_miss < self.lethal_hit:
+            raise ValueError("lethal_miss must be > 0 and below lethal_hit")
         self.shape = (-(-self.grid.height // self.factor), -(-self.grid.width // self.factor))
         self.perceived = np.full(self.shape, np.nan, np.float32)  # passable cost; NaN: none
         self.perceived_range = np.full(self.shape, np.inf, np.float32)
         self.lethal_odds = np.zeros(self.shape, np.float32)
+        self.seen = np.zeros(self.shape, bool)
+        self.told = np.zeros(self.shape, bool)
         self.prior = np.full(self.shape, np.nan, np.float64)  # NaN: not confident
+        self.prior_odds = np.zeros(self.shape, np.float32)
         self.resolution = self.grid.resolution * self.factor
 
     # --- frames ---------------------------------------------------------------------------
@@ -131,8 +162,15 @@ class PlanningMap:
 
     @property
     def blocked(self) -> NDArray[np.bool_]:
-        """(rows, cols) planning cells perception believes impassable."""
-        return self.lethal_odds > 0
+        """(rows, cols) planning cells perception, weighed with the prior, believes
+        impassable (see the module)."""
+        return _impassable(self.lethal_odds, self.prior_odds, self.seen & ~self.told)
+
+    def blocked_at(self, flat: NDArray[np.int64]) -> NDArray[np.bool_]:
+        """`blocked` of flat planning-cell indices (i · cols + j)."""
+        readings, prior = self.lethal_odds.reshape(-1)[flat], self.prior_odds.reshape(-1)[flat]
+        weigh_prior = self.seen.reshape(-1)[flat] & ~self.told.reshape(-1)[flat]
+        return _impassable(readings, prior, weigh_prior)
 
     # --- layers ---------------------------------------------------------------------------
 
@@ -163,6 +201,7 @@ class PlanningMap:
         odds = self.lethal_odds.reshape(-1)
         step = np.where(lethal, self.lethal_hit, -self.lethal_miss).astype(np.float32)
         odds[cells] = np.clip(odds[cells] + step, -self.lethal_clamp, self.lethal_clamp)
+        self.seen.reshape(-1)[cells] = True
         held = self.perceived_range.reshape(-1)[cells]
         take = ~lethal & (near <= held + 0.5 * self.resolution)
         self.perceived.reshape(-1)[cells[take]] = worst[take]
@@ -174,7 +213,7 @@ class PlanningMap:
         return self._weights(
             self.perceived.reshape(-1)[flat],
             self.prior.reshape(-1)[flat],
-            self.lethal_odds.reshape(-1)[flat] > 0,
+            self.blocked_at(flat),
         )
 
     def _weights(self, perceived: NDArray, prior: NDArray, blocked: NDArray) -> NDArray:
@@ -192,6 +231,7 @@ class PlanningMap:
         """What the operator reports after an intervention: this cell is impassable."""
         i, j = self.cell_of(x, y)
         self.lethal_odds[i, j] = self.lethal_clamp
+        self.told[i, j] = True
         self.version += 1
 
     def reveal(self, true_cost: NDArray, x: float, y: float, radius_m: float) -> None:
@@ -207,6 +247,7 @@ class PlanningMap:
         self.lethal_odds[ii, jj] = np.where(lethal, self.lethal_clamp, -self.lethal_clamp)
         self.perceived[ii, jj] = np.where(lethal, np.nan, truth[ii, jj])
         self.perceived_range[ii, jj] = np.where(lethal, np.inf, 0.0)
+        self.told[ii, jj] = True
         self.version += 1
 
     def set_prior(self, patch: PriorPatch) -> None:
@@ -215,9 +256,9 @@ class PlanningMap:
         take the block maximum of the expected weight (see the module) where every sub-cell
         is confident, else lose their prior."""
         # the weight of each patch pixel, then on its step×step scene cells
-        weight = self._expected_weight(patch.mu, patch.sigma)
+        weight, p_lethal = self._expected_weight(patch.mu, patch.sigma)
         ok = _cells(patch.confident & np.isfinite(weight), patch.step)
-        weight = _cells(weight, patch.step)
+        weight, p_lethal = _cells(weight, patch.step), _cells(p_lethal, patch.step)
         row0, col0, f = patch.row0, patch.col0, self.factor
         i0, j0 = max(-(-row0 // f), 0), max(-(-col0 // f), 0)
         i1 = min((row0 + weight.shape[0]) // f, self.grid.height // f)
@@ -226,35 +267,54 @@ class PlanningMap:
             return
         r0, c0 = i0 * f - row0, j0 * f - col0
         part = np.s_[r0 : r0 + (i1 - i0) * f, c0 : c0 + (j1 - j0) * f]
-        weight, ok = weight[part], ok[part]
+        weight, ok, p_lethal = weight[part], ok[part], p_lethal[part]
         shape = (i1 - i0, f, j1 - j0, f)
         worst = np.where(ok, weight, 0).reshape(shape).max(axis=(1, 3))
+        likeliest = np.where(ok, p_lethal, 0).reshape(shape).max(axis=(1, 3))
         all_ok = ok.reshape(shape).all(axis=(1, 3))
         ii, jj = np.mgrid[i0:i1, j0:j1]
         flat = (ii * self.shape[1] + jj).ravel()
         before = self._effective(flat)
         self.prior[i0:i1, j0:j1] = np.where(all_ok, worst, np.nan)
+        self.prior_odds[i0:i1, j0:j1] = np.where(all_ok, self._log_odds(likeliest), 0.0)
         self._changed(before, self._effective(flat))
+
+    def _log_odds(self, p: NDArray[np.floating]) -> NDArray[np.float32]:
+        """ln(p / (1 − p)) (nats), bounded to the prior's (see the module)."""
+        p = np.asarray(p, np.float64)
+        with np.errstate(divide="ignore"):
+            odds = np.log(p) - np.log1p(-p)
+        return np.clip(odds, -self._prior_floor, self.prior_clamp).astype(np.float32)
+
+    @property
+    def _prior_floor(self) -> float:
+        """The most a prior's log-odds may speak for open ground (nats): less than one
+        lethal reading."""
+        return self.lethal_hit - self.lethal_miss
 
     def _expected_weight(
         self, mu: NDArray[np.floating], sigma: NDArray[np.floating]
-    ) -> NDArray[np.float64]:
-        """The planning weight of predictions N(μ, σ_p²) of ln cost (see the module)."""
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The planning weight of predictions N(μ, σ_p²) of ln cost (see the module), and
+        their probability P_L of an impassable cell."""
         m, sd = mu.astype(np.float64), sigma.astype(np.float64)
         cap = min(self.prior_cap, COST_MAX)
         cost = np.clip(np.exp(np.minimum(m + self.risk_z * sd, math.log(COST_MAX))), COST_MIN, None)
         p_lethal = ndtr((m - math.log(self.blocked_above)) / np.maximum(sd, 1e-6))
         lethal = plan_weight(np.array(cap), self.objective, self.blocked_above)
-        return (1 - p_lethal) * plan_weight(
+        passable = plan_weight(
             np.minimum(cost, min(np.nextafter(self.blocked_above, 0), cap)),
             self.objective,
             self.blocked_above,
-        ) + p_lethal * lethal
+        )
+        return (1 - p_lethal) * passable + p_lethal * lethal, p_lethal
 
     def set_prior_everywhere(self, cost: NDArray[np.floating]) -> None:
         """The whole scene's prior, all confident (the oracle: cost = the truth)."""
         truth = block_max(cost.astype(np.float32), self.factor, COST_MAX)
         self.prior = plan_weight(truth, self.objective, self.blocked_above)
+        lethal = truth >= self.blocked_above
+        self.prior_odds = np.where(lethal, self.prior_clamp, -self._prior_floor).astype(np.float32)
         self.version += 1
 
     # --- planning -------------------------------------------------------------------------
@@ -274,6 +334,11 @@ class PlanningMap:
             return least_cost_path(cost, start, goal, resolution=self.resolution).cells
         except (InvalidEndpoint, NoPath):
             return None
+
+
+def _impassable(readings: NDArray, prior: NDArray, weigh_prior: NDArray) -> NDArray[np.bool_]:
+    """Log-odds of impassable (nats) > 0: the readings', plus the prior's where weighed."""
+    return readings + np.where(weigh_prior, prior, 0.0) > 0
 
 
 def _cells(values: NDArray, step: int) -> NDArray:
