@@ -16,22 +16,23 @@ its scene cells' costs (conservative: one lethal scene cell blocks the block). L
 A cell seen by perception is impassable when its log-odds of impassable — the readings'
 sum plus, where the prior is confident, the prior's own log-odds ln(P_L / (1 − P_L)) — is
 > 0. The prior's log-odds is bounded to [−(`lethal_hit` − `lethal_miss`), `prior_clamp`]
-(the oracle's: those bounds). Above: a prediction sure of an obstacle is evidence that
-passable readings must outweigh (five for one predicted surely impassable), so a single
-misread at range does not open a gap in a wall the prior is sure of (measured: the
-oracle, its prior the truth, drove into dead ends through such gaps on the LiDAR town;
-README); `prior_clamp` < `lethal_clamp`, so readings can always overturn it. Below: a
-single lethal reading still blocks whatever the prior (perception's word on an obstacle
-is never outweighed by a prediction; a prediction sure of open ground outweighing one
-lethal reading let an over-confident learner circle in front of water it had predicted
-to be road, measured), but a cell predicted open is cleared by one passable reading
-after a misread instead of three. Cells the operator has told the truth of
-(`mark_lethal`, `reveal`) take the readings alone. The prior never blocks a cell
-perception has not seen (a prediction can be wrong), it only makes cells expensive — and
-at most `prior_cap` per metre: a prediction of "impassable" that is wrong costs the
-vehicle a detour, one that is right is confirmed by perception on approach, so weighing
-it as the lethal cost (`COST_MAX` per metre, over a thousand times an unknown cell's
-default) would send the vehicle on any detour through
+(the oracle's: those bounds):
+- below, a prediction sure of open ground clears a lethal misread with one passable
+  reading instead of three, yet a single lethal reading still blocks whatever the prior
+  (perception's word on an obstacle is never outweighed by a prediction). A misread
+  blocking a one-cell passage had sent the oracle, its prior the truth, into dead ends on
+  the LiDAR town (README). Unbounded (±5), a prediction sure of open ground outweighed a
+  lethal reading, and the over-confident `seed` learner circled for 30 min in front of
+  water it had predicted to be road;
+- above, a prediction sure of an obstacle is evidence that passable readings must
+  outweigh (five for one predicted surely impassable), so a misread at range does not
+  open a gap in it; `prior_clamp` < `lethal_clamp`, so readings can always overturn it.
+Cells the operator has told the truth of (`mark_lethal`, `reveal`) take the readings
+alone. The prior never blocks a cell perception has not seen (a prediction can be wrong),
+it only makes cells expensive — and at most `prior_cap` per metre: a prediction of
+"impassable" that is wrong costs the vehicle a detour, one that is right is confirmed by
+perception on approach, so weighing it as the lethal cost (`COST_MAX` per metre, over a
+thousand times an unknown cell's default) would send the vehicle on any detour through
 unknown ground up to a thousand times longer (measured on the bundled scene: MOLL wandered
 for 30 min on a course that perception alone finished in 13; README).
 
