@@ -159,12 +159,13 @@ def test_alignment_experiment_reports_the_search_against_a_control_and_the_error
 def test_alignment_searches_wider_when_the_best_shift_is_on_the_border(tmp_path):
     out = tmp_path / "out"
     argv = ["experiment", "alignment", "--data-dir", str(tmp_path / "data"), "--out", str(out)]
-    argv += ["--west", "0", "--north", "8", "--no-control", "--minutes", "4"]
+    argv += ["--west", "0", "--north", "10", "--no-control", "--minutes", "4"]
     assert main([*argv, "--min-distance", "100"]) == 0
     report = json.loads((out / "dubai-sample-alignment.json").read_text())
-    assert report["imposed_on_cells_m"] == [0.0, 8.0]  # beyond the default ±6 m grid
+    assert report["imposed_on_cells_m"] == [0.0, 10.0]  # beyond the default ±6 m grid
     assert report["searched_extents_m"] == [6.0, 12.5]  # on its border: searched again
-    assert report["grid"]["extent_m"] == 12.5 and report["best_offset_m"][1] > 6.5
+    assert report["grid"]["extent_m"] == 12.5
+    np.testing.assert_allclose(report["best_offset_m"], [0.0, 10.0], atol=1.0)  # found there
 
 
 def test_feature_selection_experiment_compares_full_and_ard_subset(tmp_path, capsys):
