@@ -236,6 +236,8 @@ def test_a_confident_prediction_takes_its_log_odds_in_readings_to_overturn(setup
     assert pmap.prior_odds[0, 0] == -(pmap.lethal_hit - pmap.lethal_miss)
     with pytest.raises(ValueError, match="prior_clamp"):  # readings could not overturn it
         PlanningMap(world.grid, 2, prior_clamp=pmap.lethal_clamp)
+    with pytest.raises(ValueError, match="lethal_miss"):  # no floor below one lethal reading
+        PlanningMap(world.grid, 2, lethal_miss=pmap.lethal_hit)
 
 
 def test_the_prior_weighs_as_its_expected_weight_with_the_chance_of_a_lethal_cell(setup):
