@@ -25,7 +25,7 @@ from mollsvc.service.patches import MAX_PATCH_RADIUS_M, widest_radius_m
 from mollsvc.service.scenes import ingest, register_sample_scene
 from mollsvc.sim.courses import draw_courses
 from mollsvc.sim.drive import DriveParams
-from mollsvc.sim.planner import OBJECTIVES
+from mollsvc.sim.planner import OBJECTIVES, PlanningMap
 from mollsvc.sim.table1 import format_table, plot_course, run_table1, summary, write_report
 from mollsvc.sim.transport import InProcessClient
 from mollsvc.sim.world import load_classes, read_legend, sample_world, world_from_classes
@@ -265,6 +265,8 @@ def _cmd_table1(args: argparse.Namespace) -> int:
     experiment_hyperparameters(args, args.learner)  # bad values fail here, before any driving
     if args.replan_hysteresis < 0 or not args.prior_cap > 0:
         raise UsageError("--replan-hysteresis must be ≥ 0 and --prior-cap > 0")
+    if not 0 <= args.recheck_odds < PlanningMap.lethal_clamp:
+        raise UsageError(f"--recheck-odds must be in [0, {PlanningMap.lethal_clamp:g}) nats")
     if not 0 < args.patch_radius <= MAX_PATCH_RADIUS_M:
         raise UsageError(f"--patch-radius must be in (0, {MAX_PATCH_RADIUS_M:g}] m")
     service = _service(args)
@@ -304,6 +306,7 @@ def _cmd_table1(args: argparse.Namespace) -> int:
         replan_hysteresis=args.replan_hysteresis,
         prior_cap=args.prior_cap,
         risk_z=args.risk_z,
+        recheck_odds=args.recheck_odds,
     )
     results = run_table1(world, courses, new_client, columns=columns, params=params, log=log)
     report = {
@@ -312,6 +315,7 @@ def _cmd_table1(args: argparse.Namespace) -> int:
         "objective": args.objective,
         "replan_hysteresis": params.replan_hysteresis,
         "prior_cap": params.prior_cap,
+        "recheck_odds": params.recheck_odds,
         "risk_z": params.risk_z,
         "patch_radius_m": params.patch_radius_m,
         **_far_report(args),
@@ -826,6 +830,13 @@ def add_experiment_commands(
         type=float,
         default=DriveParams().prior_cap,
         help="the most cost per metre a prior prediction weighs as (impassable included)",
+    )
+    p.add_argument(
+        "--recheck-odds",
+        type=float,
+        default=DriveParams().recheck_odds,
+        help="a seen cell whose log-odds of impassable is in (0, this] nats is not blocked "
+        "but weighs as a prediction of impassable (one lethal reading: 3)",
     )
     p.add_argument(
         "--patch-radius",

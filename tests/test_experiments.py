@@ -64,9 +64,11 @@ def test_table1_drives_missions_with_the_noise_and_confidence_it_is_given(tmp_pa
     extra = ["--shared-noise", "--confidence-sigma", "1.5", "--min-distance", "80"]
     extra += ["--noise-prior-n", "500", "--noise-prior-sigma-l", "0.9", "--correlation-m", "3"]
     extra += ["--prior-cost", "100", "--far-radius", "300", "--far-resolution", "2"]
+    extra += ["--recheck-odds", "3"]
     assert main([*argv, "--courses", "1", "--max-distance", "120", *extra]) == 0
     report = json.loads((tmp_path / "out" / "table1.json").read_text())
     assert (report["far_radius_m"], report["far_resolution_m"]) == (300.0, 2.0)
+    assert report["recheck_odds"] == 3.0
     store = MissionService.open(str(data)).missions
     params = [store.get(m).params for m in store.ids()]
     assert sorted(p["learner"] for p in params) == ["experts", "seed"]
@@ -83,6 +85,8 @@ def test_table1_drives_missions_with_the_noise_and_confidence_it_is_given(tmp_pa
     assert "prior_cost" in capsys.readouterr().err
     assert main([*argv, "--data-dir", str(tmp_path / "other"), "--patch-radius", "300"]) == 2
     assert "--patch-radius must be in (0, 250] m" in capsys.readouterr().err
+    assert main([*argv, "--data-dir", str(tmp_path / "other"), "--recheck-odds", "-1"]) == 2
+    assert "--recheck-odds must be in [0, 10) nats" in capsys.readouterr().err
     assert main([*argv, "--data-dir", str(tmp_path / "other"), "--far-radius", "60"]) == 2
     assert "must exceed --patch-radius" in capsys.readouterr().err
     assert not (tmp_path / "other").exists()

@@ -240,6 +240,28 @@ def test_a_confident_prediction_takes_its_log_odds_in_readings_to_overturn(setup
         PlanningMap(world.grid, 2, lethal_miss=pmap.lethal_hit)
 
 
+def test_a_cell_one_lethal_reading_speaks_for_weighs_as_a_predicted_obstacle_to_recheck(setup):
+    _, _, world = setup
+    usual = PlanningMap(world.grid, 2, prior_cap=1000.0)
+    recheck = PlanningMap(world.grid, 2, prior_cap=1000.0, recheck_odds=3.0)
+    block = (5, 5)
+    for pmap in (usual, recheck):
+        _read_block(pmap, block, 48.0)
+        _read_block(pmap, block, LETHAL_COST)  # −1 + 3 = 2 nats
+    assert usual.blocked[block] and not np.isfinite(usual.plan_cost()[block])
+    assert not recheck.blocked[block]
+    assert recheck.plan_cost()[block] == 1000.0  # a prediction of impassable, capped
+    _read_block(recheck, block, 48.0)  # 1 nat: still in doubt
+    assert recheck.plan_cost()[block] == 1000.0
+    _read_block(recheck, block, 48.0)  # 0: the passable reading is the cost again
+    assert recheck.plan_cost()[block] == 48.0
+    _read_block(recheck, block, LETHAL_COST)
+    _read_block(recheck, block, LETHAL_COST)  # 6 nats: two readings block
+    assert recheck.blocked[block] and recheck.blocked_at(np.array([5 * recheck.shape[1] + 5]))[0]
+    with pytest.raises(ValueError, match="recheck_odds"):
+        PlanningMap(world.grid, 2, recheck_odds=-1.0)
+
+
 def test_the_prior_weighs_as_its_expected_weight_with_the_chance_of_a_lethal_cell(setup):
     _, _, world = setup
     pmap = PlanningMap(world.grid, 1)

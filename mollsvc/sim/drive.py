@@ -65,8 +65,9 @@ class DriveParams:
     replan_hysteresis: a new plan replaces the path followed only if that path costs more
     than (1 + this) × the new plan;
     planning_resolution_m: planning cell size (a whole number of scene cells);
-    default_cost: assumed where nothing is known; objective, risk_z, prior_cap: the
-    planner's (`PlanningMap`); goal_radius_m; stuck_s; guide_radius_m; max_time_s."""
+    default_cost: assumed where nothing is known; objective, risk_z, prior_cap,
+    recheck_odds: the planner's (`PlanningMap`); goal_radius_m; stuck_s; guide_radius_m;
+    max_time_s."""
 
     tick_hz: float = 5.0
     push_range_m: float = 12.0
@@ -83,6 +84,7 @@ class DriveParams:
     objective: str = "cost"
     risk_z: float = 0.0
     prior_cap: float = 1000.0
+    recheck_odds: float = 0.0
     goal_radius_m: float = 2.0
     stuck_s: float = 120.0
     guide_radius_m: float = 30.0
@@ -159,6 +161,7 @@ def drive(
         objective=params.objective,
         risk_z=params.risk_z,
         prior_cap=params.prior_cap,
+        recheck_odds=params.recheck_odds,
     )
     if mode == "oracle":
         pmap.set_prior_everywhere(world.cost)

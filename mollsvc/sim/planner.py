@@ -27,8 +27,12 @@ sum plus, where the prior is confident, the prior's own log-odds ln(P_L / (1 −
 - above, a prediction sure of an obstacle is evidence that passable readings must
   outweigh (five for one predicted surely impassable), so a misread at range does not
   open a gap in it; `prior_clamp` < `lethal_clamp`, so readings can always overturn it.
-Cells the operator has told the truth of (`mark_lethal`, `reveal`) take the readings
-alone. The prior never blocks a cell perception has not seen (a prediction can be wrong),
+With `recheck_odds` > 0 a seen cell blocks only above it; one whose log-odds is in
+(0, `recheck_odds`] — one lethal reading's worth for 3 — weighs as a prediction of
+impassable (`prior_cap`), a detour worth taking only to read it again (measured, not the
+default: it helps the vehicle without a prior most; README). Cells the operator has told
+the truth of (`mark_lethal`, `reveal`) take the readings alone.
+The prior never blocks a cell perception has not seen (a prediction can be wrong),
 it only makes cells expensive — and at most `prior_cap` per metre: a prediction of
 "impassable" that is wrong costs the vehicle a detour, one that is right is confirmed by
 perception on approach, so weighing it as the lethal cost (`COST_MAX` per metre, over a
@@ -104,7 +108,9 @@ class PlanningMap:
     prediction weighs as (an impassable prediction included); lethal_*: the fusion's log-odds
     steps and bound (nats); prior_clamp: the upper bound of the prior's log-odds (nats;
     below lethal_clamp, so that readings can always overturn a prediction; its lower bound
-    is −(lethal_hit − lethal_miss), so that one lethal reading always blocks)."""
+    is −(lethal_hit − lethal_miss), so that one lethal reading always blocks); recheck_odds:
+    the log-odds (nats, ≥ 0, below lethal_clamp) a seen cell must exceed to block (0: any
+    positive)."""
 
     grid: GridSpec
     factor: int
@@ -117,6 +123,7 @@ class PlanningMap:
     lethal_miss: float = 1.0
     lethal_clamp: float = 10.0
     prior_clamp: float = 5.0
+    recheck_odds: float = 0.0
     perceived: NDArray[np.float32] = field(init=False)
     perceived_range: NDArray[np.float32] = field(init=False)
     lethal_odds: NDArray[np.float32] = field(init=False)
@@ -138,6 +145,8 @@ class PlanningMap:
             raise ValueError("prior_clamp must be ≥ 0 and below lethal_clamp")
         if not 0 < self.lethal_miss < self.lethal_hit:
             raise ValueError("lethal_miss must be > 0 and below lethal_hit")
+        if not 0 <= self.recheck_odds < self.lethal_clamp:
+            raise ValueError("recheck_odds must be ≥ 0 and below lethal_clamp")
         self.shape = (-(-self.grid.height // self.factor), -(-self.grid.width // self.factor))
         self.perceived = np.full(self.shape, np.nan, np.float32)  # passable cost; NaN: none
         self.perceived_range = np.full(self.shape, np.inf, np.float32)
@@ -165,13 +174,21 @@ class PlanningMap:
     def blocked(self) -> NDArray[np.bool_]:
         """(rows, cols) planning cells perception, weighed with the prior, believes
         impassable (see the module)."""
-        return _impassable(self.lethal_odds, self.prior_odds, self.seen & ~self.told)
+        return self._odds() > self.recheck_odds
 
     def blocked_at(self, flat: NDArray[np.int64]) -> NDArray[np.bool_]:
         """`blocked` of flat planning-cell indices (i · cols + j)."""
-        readings, prior = self.lethal_odds.reshape(-1)[flat], self.prior_odds.reshape(-1)[flat]
-        weigh_prior = self.seen.reshape(-1)[flat] & ~self.told.reshape(-1)[flat]
-        return _impassable(readings, prior, weigh_prior)
+        return self._odds(flat) > self.recheck_odds
+
+    def _odds(self, flat: NDArray[np.int64] | None = None) -> NDArray[np.float32]:
+        """Log-odds of impassable (nats): the readings', plus the confident prior's where
+        weighed (seen, not told); of flat cell indices, or (rows, cols) of every cell."""
+        readings, prior = self.lethal_odds, self.prior_odds
+        weigh_prior = self.seen & ~self.told
+        if flat is not None:
+            readings, prior = readings.reshape(-1)[flat], prior.reshape(-1)[flat]
+            weigh_prior = weigh_prior.reshape(-1)[flat]
+        return readings + np.where(weigh_prior, prior, 0.0)
 
     # --- layers ---------------------------------------------------------------------------
 
@@ -212,16 +229,22 @@ class PlanningMap:
     def _effective(self, flat: NDArray) -> NDArray:
         """The planning weight of flat cell indices (blocked = inf), as `plan_cost`."""
         return self._weights(
-            self.perceived.reshape(-1)[flat],
-            self.prior.reshape(-1)[flat],
-            self.blocked_at(flat),
+            self.perceived.reshape(-1)[flat], self.prior.reshape(-1)[flat], self._odds(flat)
         )
 
-    def _weights(self, perceived: NDArray, prior: NDArray, blocked: NDArray) -> NDArray:
+    def _weights(self, perceived: NDArray, prior: NDArray, odds: NDArray) -> NDArray:
         cost = np.where(np.isfinite(perceived), perceived, self.default_cost)
         weight = plan_weight(cost, self.objective, self.blocked_above)
         weight = np.where(np.isfinite(perceived) | ~np.isfinite(prior), weight, prior)
-        return np.where(blocked, np.inf, weight)
+        doubt = odds > 0
+        weight = np.where(doubt, np.maximum(weight, self._lethal_weight), weight)
+        return np.where(odds > self.recheck_odds, np.inf, weight)
+
+    @property
+    def _lethal_weight(self) -> float:
+        """What a prediction of impassable weighs per metre (at most `prior_cap`)."""
+        cap = min(self.prior_cap, COST_MAX)
+        return float(plan_weight(np.array(cap), self.objective, self.blocked_above))
 
     def _changed(self, before: NDArray, after: NDArray) -> None:
         """Bump `version` (the planner re-plans on it) only if a planning weight changed."""
@@ -302,13 +325,12 @@ class PlanningMap:
         cap = min(self.prior_cap, COST_MAX)
         cost = np.clip(np.exp(np.minimum(m + self.risk_z * sd, math.log(COST_MAX))), COST_MIN, None)
         p_lethal = ndtr((m - math.log(self.blocked_above)) / np.maximum(sd, 1e-6))
-        lethal = plan_weight(np.array(cap), self.objective, self.blocked_above)
         passable = plan_weight(
             np.minimum(cost, min(np.nextafter(self.blocked_above, 0), cap)),
             self.objective,
             self.blocked_above,
         )
-        return (1 - p_lethal) * passable + p_lethal * lethal, p_lethal
+        return (1 - p_lethal) * passable + p_lethal * self._lethal_weight, p_lethal
 
     def set_prior_everywhere(self, cost: NDArray[np.floating]) -> None:
         """The whole scene's prior, all confident (the oracle: cost = the truth)."""
@@ -323,7 +345,7 @@ class PlanningMap:
     def plan_cost(self) -> NDArray[np.float64]:
         """Planning weight per metre of each planning cell (see `plan_weight`); inf =
         impassable."""
-        return self._weights(self.perceived, self.prior, self.blocked)
+        return self._weights(self.perceived, self.prior, self._odds())
 
     def plan(self, start: tuple[int, int], goal: tuple[int, int]) -> NDArray[np.int64] | None:
         """Planning cells (n, 2) of the least-cost path, None if there is none."""
@@ -335,11 +357,6 @@ class PlanningMap:
             return least_cost_path(cost, start, goal, resolution=self.resolution).cells
         except (InvalidEndpoint, NoPath):
             return None
-
-
-def _impassable(readings: NDArray, prior: NDArray, weigh_prior: NDArray) -> NDArray[np.bool_]:
-    """Log-odds of impassable (nats) > 0: the readings', plus the prior's where weighed."""
-    return readings + np.where(weigh_prior, prior, 0.0) > 0
 
 
 def _cells(values: NDArray, step: int) -> NDArray:
