@@ -19,6 +19,11 @@ fancy indexing of the whole feature stack already in memory (the fastest refit t
 Every example lies at least the search margin inside the scene, so the references need no
 pass to drop examples (ours still checks).
 
+The pooled model (`groups`: the sums per mixture component, assembled into the pooled
+design's statistics, k + k·c = 260 weights): ours with the default method against a refit
+per shift of the same expansion (`FeatureMap(…, "pooled")` of the in-memory stack), timed on
+REFIT_SAMPLE shifts spread over the grid and scaled to all of them.
+
 Run: .venv/bin/python benchmarks/bench_alignment.py
 BLAS and scipy.fft use THREADS threads on both sides; ours is the best of a few runs, a
 reference S times the median of its S refits (each reference makes one full pass; together
@@ -56,7 +61,7 @@ from mollsvc.alignment import (
 )
 from mollsvc.costs import to_log_cost
 from mollsvc.features import FeatureParams
-from mollsvc.learning import SufficientStats, log_evidence
+from mollsvc.learning import FeatureMap, SufficientStats, log_evidence
 from mollsvc.sample import SampleScene
 from mollsvc.service.features import FEATURE_SCALE, feature_layer_name
 from mollsvc.service.missions import Hyperparameters, shift_cells
@@ -77,6 +82,8 @@ SWATH_M = 12.0
 PATH_ROW_COL = [(280, 60), (470, 300), (620, 560), (760, 740), (930, 780)]
 HYPER = Hyperparameters()
 REPEATS = {"runs": 7, "fft": 5, "gather": 2}  # ours: best of
+POOLED_REPEATS = 3
+REFIT_SAMPLE = 15  # shifts refitted for the pooled reference
 
 
 def make_scene(data_dir: Path) -> RasterReader:
@@ -134,6 +141,29 @@ def refit_per_shift(
     return out, seconds
 
 
+def pooled_map(k: int) -> FeatureMap:
+    """The pooled learner's expansion of the k stored bands (raw, gmm_0…gmm_11, const)."""
+    c = MIXTURE_COMPONENTS
+    names = (*(f"raw_{i}" for i in range(k - c - 1)), *(f"gmm_{g}" for g in range(c)), "const")
+    return FeatureMap(names, None, "pooled")
+
+
+def refit_pooled(
+    stack: np.ndarray, fmap: FeatureMap, rows, cols, y, grid: ShiftGrid, shifts: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The pooled model's log evidence and seconds (len(shifts),) by one refit per shift."""
+    alpha, noise_var = HYPER.alpha, HYPER.sigma_l**2 + HYPER.sigma_g**2
+    d_rows, d_cols = grid.cells(shifts)
+    out, seconds = np.empty(len(shifts)), np.empty(len(shifts))
+    for s, (d_row, d_col) in enumerate(zip(d_rows, d_cols, strict=True)):
+        t0 = time.perf_counter()
+        X = fmap(stack[rows + d_row, cols + d_col])
+        st = SufficientStats.zeros(X.shape[1]).learn(X, y)
+        out[s] = log_evidence(st.G, st.b, st.yy, st.n, alpha, noise_var)
+        seconds[s] = time.perf_counter() - t0
+    return out, seconds
+
+
 def _fmt(offset: AlignmentOffset) -> str:
     return f"({offset.east_m:.2f}, {offset.north_m:.2f})"
 
@@ -158,7 +188,9 @@ def main() -> None:
             assert not np.ma.getmaskarray(values).any()
             return np.ma.getdata(values).astype(np.float64)
 
-        def search(method: str, labels_y: np.ndarray = y) -> AlignmentResult:
+        fmap = pooled_map(k)
+
+        def search(method: str, labels_y: np.ndarray = y, groups=None) -> AlignmentResult:
             return search_alignment(
                 read_window,
                 rows,
@@ -169,6 +201,7 @@ def main() -> None:
                 resolution=PIXEL_M,
                 method=method,
                 quantum=FEATURE_SCALE,
+                groups=groups,
             )
 
         with threadpool_limits(THREADS), scipy.fft.set_workers(THREADS):
@@ -180,6 +213,16 @@ def main() -> None:
             }
             memory_ev, t_memory = refit_per_shift(lambda r, c: in_memory[r, c], rows, cols, y, grid)
             service_ev, t_service = refit_per_shift(gather_service, rows, cols, y, grid)
+            pooled = search(DEFAULT_METHOD, groups=fmap.clusters)
+            t_pooled = min(
+                timeit.repeat(
+                    lambda: search(DEFAULT_METHOD, groups=fmap.clusters),
+                    number=1,
+                    repeat=POOLED_REPEATS,
+                )
+            )
+            sample = np.linspace(0, grid.size - 1, REFIT_SAMPLE).round().astype(np.int64)
+            pooled_ev, t_pooled_refit = refit_pooled(in_memory, fmap, rows, cols, y, grid, sample)
     case = f"{grid.shape[0]}×{grid.shape[1]} shifts, {len(y):,} examples, k={k}"
     table = []
     references = (("RasterReader.gather", t_service), ("in-memory gather", t_memory))
@@ -195,6 +238,16 @@ def main() -> None:
                     f"{t_ref / times[m]:.0f}×",
                 )
             )
+    t_ref = grid.size * float(np.median(t_pooled_refit))
+    table.append(
+        (
+            f"{case}, pooled ({fmap.dim} weights): {DEFAULT_METHOD} vs refit per shift "
+            "(in-memory gather)",
+            f"{t_pooled:.2f} s",
+            f"{t_ref:.1f} s",
+            f"{t_ref / t_pooled:.0f}×",
+        )
+    )
     print_table("Misalignment search (ratio: times faster)", table)
     notes = []
     for name, ev in (("in-memory", memory_ev), ("RasterReader.gather", service_ev)):
@@ -216,6 +269,12 @@ def main() -> None:
         f"no offset imposed: found {_fmt(unshifted.best_on_grid)} on the grid, "
         f"{_fmt(unshifted.best)} refined (gain {unshifted.gain_nats:.0f} nats) — the mask's "
         "own registration on its image along this path, which the imposed offset adds to"
+    )
+    diff = np.abs(pooled.surface.ravel()[sample] - pooled_ev).max()
+    notes.append(
+        f"pooled: found {_fmt(pooled.best_on_grid)} on the grid, {_fmt(pooled.best)} refined "
+        f"(gain {pooled.gain_nats:.0f} nats); vs its refit on {REFIT_SAMPLE} shifts max "
+        f"|Δ log evidence| {diff:.1e} nats; reference = S × their median seconds"
     )
     notes.append(
         "reference = S × median seconds of one refit; the full passes took "

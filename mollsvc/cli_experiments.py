@@ -17,6 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from mollsvc.alignment import MODELS
 from mollsvc.features import FeatureParams
 from mollsvc.learning import FeatureMap
 from mollsvc.plots import png_figure
@@ -463,11 +464,12 @@ def _aligned_drive(args, service: MissionService, name: str, world, shift) -> di
         return {"mean": float(error.mean()), "median": float(np.median(error))}
 
     before = prior_errors()
-    result, base = align_mission(service, mission)
+    request = AlignmentRequest(model=args.model)
+    result, base = align_mission(service, mission, request)
     found = result_json(result, base)
     extents = [found["grid"]["extent_m"]]
     if found["peak_on_border"]:  # the maximum may lie beyond the grid: search wider
-        wider = AlignmentRequest(extent_m=2 * AlignmentRequest().extent_m)
+        wider = replace(request, extent_m=2 * request.extent_m)
         result, base = align_mission(service, mission, wider)
         found = result_json(result, base)
         extents.append(found["grid"]["extent_m"])
@@ -897,6 +899,12 @@ def add_experiment_commands(
         action=argparse.BooleanOptionalAction,
         default=True,
         help="also drive with no shift imposed, to measure the labels' own offset",
+    )
+    p.add_argument(
+        "--model",
+        choices=["auto", *MODELS],
+        default="auto",
+        help="what scores a shift (auto: pooled where the features have mixture memberships)",
     )
     _course_options(p)
     p.set_defaults(func=_cmd_alignment)

@@ -36,6 +36,7 @@ from mollsvc.alignment import (
     ShiftStats,
     alignment_from_stats,
     combine_shift_stats,
+    pooled_statistics,
     refine_peak,
     search_alignment,
     shift_statistics,
@@ -43,7 +44,7 @@ from mollsvc.alignment import (
 from mollsvc.alignment.kernels import runs_stats
 from mollsvc.costs import to_log_cost
 from mollsvc.features import FeatureParams
-from mollsvc.learning import SufficientStats, log_evidence
+from mollsvc.learning import FeatureMap, SufficientStats, log_evidence
 from mollsvc.sample import sample_scene
 from mollsvc.service.features import FEATURE_SCALE, feature_layer_name
 from mollsvc.service.missions import MissionService, shift_cells
@@ -227,6 +228,47 @@ def test_statistics_of_every_shift_equal_a_refit_per_shift(
     np.testing.assert_allclose(stats.log_evidence(ALPHA, NOISE_VAR), evidence, rtol=0, atol=1e-8)
 
 
+def pooled_map(k: int) -> FeatureMap:
+    """The pooled learner's expansion of the sample's k stored bands (raw, gmm_*, const)."""
+    c = FeatureParams().mixture_components
+    names = (*(f"raw_{i}" for i in range(k - c - 1)), *(f"gmm_{g}" for g in range(c)), "const")
+    return FeatureMap(names, None, "pooled")
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_statistics_by_component_give_the_pooled_models_evidence_of_a_refit_per_shift(
+    scene, features, method
+):
+    """Grouped by the component of largest membership at each shifted cell, the sums of
+    every method assemble into the pooled design's statistics: one refit per shift of
+    `FeatureMap(…, "pooled")` rows (the learner's own expansion) gives the same evidence."""
+    grid = ShiftGrid.from_metres(scene.grid.resolution, 1.5)
+    rows, cols, y = random_examples(4, (300, 380), (500, 620), 2000)
+    fmap = pooled_map(features.shape[2])
+    stats = shift_statistics(
+        window_reader(scene),
+        rows,
+        cols,
+        y,
+        grid,
+        method=method,
+        quantum=FEATURE_SCALE,
+        groups=fmap.clusters,
+        shift_block=5,
+    )
+    c, k = len(fmap.clusters), features.shape[2]
+    assert stats.grouped and stats.G.shape == (grid.size, c, k, k) and stats.n == len(y)
+    evidence, Gs = [], []
+    for d_row, d_col in zip(*grid.cells(), strict=True):
+        ref = SufficientStats.zeros(fmap.dim).learn(fmap(features[rows + d_row, cols + d_col]), y)
+        evidence.append(log_evidence(ref.G, ref.b, ref.yy, ref.n, ALPHA, NOISE_VAR))
+        Gs.append(ref.G)
+    np.testing.assert_allclose(pooled_statistics(stats.G, stats.b)[0], Gs, rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(stats.log_evidence(ALPHA, NOISE_VAR), evidence, rtol=0, atol=1e-7)
+    # every example falls in exactly one component at every shift
+    np.testing.assert_allclose(stats.G[:, :, -1, -1].sum(axis=1), len(y))
+
+
 @pytest.mark.parametrize("method", METHODS)
 def test_examples_without_features_at_some_shift_are_dropped_for_every_shift(
     scene, features, method
@@ -367,7 +409,7 @@ def drive(scene):
     return rows[ok], cols[ok], y0[ok], y[ok]
 
 
-def run_search(scene, rows, cols, y, method: str = DEFAULT_METHOD):
+def run_search(scene, rows, cols, y, method: str = DEFAULT_METHOD, groups=None):
     return search_alignment(
         window_reader(scene),
         rows,
@@ -378,6 +420,7 @@ def run_search(scene, rows, cols, y, method: str = DEFAULT_METHOD):
         resolution=scene.grid.resolution,
         method=method,
         quantum=FEATURE_SCALE,
+        groups=groups,
     )
 
 
@@ -402,6 +445,16 @@ def test_recovers_a_known_misregistration_of_real_imagery(scene, drive):
     assert result.gain_nats > 1000
     d_true = np.array(shift_cells(*TRUE_OFFSET, scene.grid.resolution))
     assert np.all(np.abs(np.subtract(result.best_cells, d_true)) <= 1)
+
+
+def test_the_pooled_model_recovers_the_known_misregistration_too(scene, drive, features):
+    rows, cols, _, y = drive
+    result = run_search(scene, rows, cols, y, groups=pooled_map(features.shape[2]).clusters)
+    assert result.model == "pooled" and result.gain_nats > 1000
+    d_true = np.array(shift_cells(*TRUE_OFFSET, scene.grid.resolution))
+    assert np.all(np.abs(np.subtract(result.best_cells, d_true)) <= 1)
+    error = np.subtract((result.best.east_m, result.best.north_m), TRUE_OFFSET)
+    assert np.all(np.abs(error) <= result.grid.step_m)
 
 
 def test_a_mission_applying_the_found_offset_learns_the_statistics_the_search_maximised(

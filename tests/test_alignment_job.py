@@ -50,8 +50,9 @@ def misregistered_batches(grid, offset, n_ticks: int = 40, sensor_m: float = 10.
         yield f"align-{t}", np.stack([x, y, seen, dist[ok]], axis=1)
 
 
-def drive(client, grid, offset) -> str:
-    mission = client.post("/missions", json={"scene": SCENE}).json()["id"]
+def drive(client, grid, offset, learner: str = "seed") -> str:
+    body = {"scene": SCENE, "hyperparameters": {"learner": learner}}
+    mission = client.post("/missions", json=body).json()["id"]
     for batch_id, rows in misregistered_batches(grid, offset):
         r = client.post(
             f"/missions/{mission}/samples", json={"batch_id": batch_id, "samples": rows.tolist()}
@@ -60,8 +61,8 @@ def drive(client, grid, offset) -> str:
     return mission
 
 
-def search(client, mission: str) -> dict:
-    r = client.post(f"/missions/{mission}/alignment", json={"extent_m": 6.3})
+def search(client, mission: str, model: str = "auto") -> dict:
+    r = client.post(f"/missions/{mission}/alignment", json={"extent_m": 6.3, "model": model})
     assert r.status_code == 202, r.text
     return wait_done(client, r.json()["id"])
 
@@ -78,6 +79,7 @@ def test_alignment_recovers_a_known_shift_and_apply_relearns(client, tmp_path):
     before = client.get(f"/missions/{mission}").json()
     record = search(client, mission)
     result = record["result"]
+    assert result["model"] == "pooled"  # the default where the features have memberships
     east, north = np.subtract(result["best_offset_m"], control)
     assert abs(east - TRUE_OFFSET[0]) <= grid.resolution
     assert abs(north - TRUE_OFFSET[1]) <= grid.resolution
@@ -85,9 +87,15 @@ def test_alignment_recovers_a_known_shift_and_apply_relearns(client, tmp_path):
     assert result["peak_on_border"] is False
     surface = np.array(result["surface"])
     assert surface.shape == tuple(result["grid"]["shape"]) == (25, 25)  # ±6.3 m at 0.5 m
-    # the zero shift is the mission as it stands: its evidence is the mission's
-    if result["n_dropped"] == 0:
-        assert surface[12, 12] == pytest.approx(before["log_evidence"], rel=1e-6)
+    # the zero shift is the examples as they stand: the linear model's evidence is this
+    # (seed) mission's, the pooled model's that of a pooled mission of the same examples
+    linear = search(client, mission, "linear")["result"]
+    assert linear["model"] == "linear" and linear["n_dropped"] == result["n_dropped"]
+    pooled = client.get(f"/missions/{drive(client, grid, TRUE_OFFSET, 'pooled')}").json()
+    assert result["n_dropped"] == 0  # (the drive keeps 6.3 m from the scene's edge)
+    assert np.array(linear["surface"])[12, 12] == pytest.approx(before["log_evidence"], rel=1e-6)
+    assert surface[12, 12] == pytest.approx(pooled["log_evidence"], rel=1e-6)
+    assert abs(np.subtract(linear["best_offset_m"], control)[0] - TRUE_OFFSET[0]) <= 1.0
 
     png = client.get(f"/jobs/{record['id']}/files/evidence.png")
     assert png.status_code == 200 and png.headers["content-type"] == "image/png"

@@ -134,6 +134,7 @@ def _cmd_align(args: argparse.Namespace) -> int:
         "extent_m": args.extent,
         "step_m": args.step,
         "method": args.method,
+        "model": args.model,
     }
     queue = _queue(args)
     result = run_job(args, "alignment", params, queue)
@@ -258,6 +259,12 @@ def add_job_commands(commands: argparse._SubParsersAction, common: argparse.Argu
     p.add_argument("--extent", type=float, default=6.3, help="search ±extent m (default 6.3)")
     p.add_argument("--step", type=float, help="step in m (default: one feature cell)")
     p.add_argument("--method", choices=["auto", "runs", "fft", "gather"], default="auto")
+    p.add_argument(
+        "--model",
+        choices=["auto", "linear", "pooled"],
+        default="auto",
+        help="what scores a shift (auto: pooled where the features have mixture memberships)",
+    )
     p.add_argument(
         "--apply", action="store_true", help="then set the offset and relearn the mission"
     )

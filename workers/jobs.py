@@ -233,14 +233,21 @@ def _alignment_request(params: dict) -> AlignmentRequest:
     return AlignmentRequest(params["extent_m"], params["step_m"], params["method"])
 
 
+def _alignment_model(params: dict) -> str:
+    """The resolved model (jobs queued before there was a choice scored with "linear")."""
+    return params.get("model", "linear")
+
+
 def _alignment_validate(ctx: JobContext, params: dict) -> dict:
     record = ctx.service.mission(params["mission"])
     request = AlignmentRequest(
         float(params.get("extent_m", 6.3)),
         None if params.get("step_m") is None else float(params["step_m"]),
         params.get("method", "auto"),
+        params.get("model", "auto"),
     )
     grid = request.grid(ctx.service.scenes.open(record.scene).grid.resolution)
+    model = request.resolved_model(ctx.service.feature_map(record))
     if record.stats.n < 1:
         raise InvalidParameters(f"mission {record.id} has no examples to align")
     return {
@@ -248,6 +255,7 @@ def _alignment_validate(ctx: JobContext, params: dict) -> dict:
         "extent_m": request.extent_m,
         "step_m": request.step_m,
         "method": request.resolved_method,
+        "model": model,
         "shifts": grid.size,
     }
 
@@ -280,6 +288,7 @@ def _alignment_chunk(ctx: JobContext, params: dict, part: dict, progress: Progre
         _alignment_grid(ctx, params),
         params["method"],
         part,
+        _alignment_model(params),
     )
     return stats_bytes(stats)
 

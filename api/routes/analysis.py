@@ -24,11 +24,13 @@ router = APIRouter(tags=["jobs"], responses=ERROR_RESPONSES)
 
 class AlignmentIn(BaseModel):
     """The shift grid searched: ±extent_m in east and north, every step_m (default: the
-    feature resolution, i.e. one cell)."""
+    feature resolution, i.e. one cell); the model that scores a shift (auto: pooled where
+    the features have mixture memberships, else linear)."""
 
     extent_m: float = Field(6.3, gt=0, le=100)
     step_m: float | None = Field(None, gt=0, le=50)
     method: Literal["auto", "runs", "fft", "gather"] = "auto"
+    model: Literal["auto", "linear", "pooled"] = "auto"
 
 
 class OffsetIn(BaseModel):

@@ -48,7 +48,9 @@ memory — "runs" is 161–248× and 75–87× faster and is the default, "fft" 
 of 1,442 steps × 1,369 shifts) and ~45 ms in b's 21 rfft2 per chunk, the rest in reading and
 checking windows; "fft" in 230 forward and (pruned) inverse rfft2 per chunk over windows ~3×
 the examples' area (a swath is narrow against the ±M margin); "gather" in the S·m·k gather
-and the S·m·k² products.
+and the S·m·k² products. Grouped by 12 components (the pooled model, 260 weights), "runs"
+takes 1.98 s against 144 s for a refit per shift in memory (73×): 12 passes and a
+260-weight Cholesky per shift.
 
 Splitting the work over processes: statistics are additive over disjoint example sets and
 can be concatenated over disjoint blocks of shifts (`combine_shift_stats`). Validity is
@@ -90,6 +92,9 @@ Progress = Callable[[float, str], None]
 METHODS = ("runs", "fft", "gather")
 DEFAULT_METHOD = "runs"
 DEFAULT_EXTENT_M = 6.3
+MODELS = ("linear", "pooled")
+"""What scores a shift: the linear model on the features, or the `pooled` model (shared
+weights and each mixture component's deviation), from statistics grouped by component."""
 DEFAULT_CHUNK_CELLS = 256
 """Longest side (cells) of a chunk's bounding box: with the margin, bounds a window's size."""
 MAX_SHIFTS = 201 * 201
@@ -214,8 +219,11 @@ class ShiftStats:
     """Data statistics of one example set under a block of shifts.
 
     indices (B,): shift indices of a `ShiftGrid`; G (B, k, k), b (B, k): Σ xxᵀ and Σ x y of
-    the examples' features under each shift; yy = Σ y², n = number of examples (the same for
-    every shift); n_dropped: examples left out because some shift of the grid reads no data.
+    the examples' features under each shift — or, grouped by mixture component, G (B, c, k,
+    k) and b (B, c, k): those sums over the examples whose shifted cell's largest membership
+    is component g (`shift_statistics(groups=…)`); yy = Σ y², n = number of examples (the
+    same for every shift); n_dropped: examples left out because some shift of the grid reads
+    no data.
     """
 
     indices: NDArray[np.int64]
@@ -225,14 +233,46 @@ class ShiftStats:
     n: float
     n_dropped: int
 
+    @property
+    def grouped(self) -> bool:
+        """Whether the sums are per mixture component (G (B, c, k, k))."""
+        return self.G.ndim == 4
+
     def log_evidence(self, alpha: ArrayLike, noise_var: float) -> NDArray[np.float64]:
         """log p(y) (nats) under each shift (B,): one batched Cholesky.
 
-        alpha: prior precision, scalar or (k,); noise_var: s² = σ_l² + σ_g² (ln cost²)."""
+        Ungrouped: the linear model on the features. Grouped: the `pooled` model (the
+        features and each component's deviation, `mollsvc.learning.expansion`), whose data
+        statistics per shift are assembled from the components' sums. alpha: prior
+        precision, scalar or one per weight (k, or k + k·c pooled); noise_var: s² = σ_l² +
+        σ_g² (ln cost²)."""
         B = len(self.indices)
-        return log_evidence(
-            self.G, self.b, np.full(B, self.yy), np.full(B, self.n), alpha, noise_var
-        )
+        G, b = pooled_statistics(self.G, self.b) if self.grouped else (self.G, self.b)
+        return log_evidence(G, b, np.full(B, self.yy), np.full(B, self.n), alpha, noise_var)
+
+
+def pooled_statistics(
+    G: NDArray[np.float64], b: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The `pooled` design's G (B, d, d) and b (B, d), d = k + k·c, from the sums per
+    component G (B, c, k, k), b (B, c, k). Weights in `FeatureMap` order: the k features,
+    then feature j of component g at k + j·c + g. An example of component g has pooled
+    features (x, x at the expert slots of g, 0 elsewhere), so the shared block is Σ_g G_g,
+    the shared × expert block of g is G_g, and the expert blocks are block-diagonal."""
+    B, c, k, _ = G.shape
+    d = k + k * c
+    pooled = np.zeros((B, d, d))
+    experts = np.zeros((B, k, c, k, c))
+    groups = np.arange(c)
+    experts[:, :, groups, :, groups] = np.moveaxis(G, 1, 0)  # (c, B, k, k) on the diagonal
+    pooled[:, k:, k:] = experts.reshape(B, k * c, k * c)
+    cross = np.moveaxis(G, 1, -1).reshape(B, k, k * c)  # [j, l·c + g] = G_g[j, l]
+    pooled[:, :k, :k] = G.sum(axis=1)
+    pooled[:, :k, k:] = cross
+    pooled[:, k:, :k] = np.swapaxes(cross, 1, 2)
+    shared = b.sum(axis=1)
+    expert_b = np.swapaxes(b, 1, 2).reshape(B, k * c)  # [l·c + g] = b_g[l]
+    return pooled, np.concatenate([shared, expert_b], axis=1)
 
 
 def combine_shift_stats(parts: Iterable[ShiftStats]) -> ShiftStats:
@@ -282,7 +322,8 @@ class AlignmentResult:
     Δrow = (i - n)·step, north decreasing down the rows); best: the refined offset;
     best_on_grid / best_cells: the grid argmax as an offset and as (Δrow, Δcol) cells;
     gain_nats: evidence at the grid argmax minus at zero shift; n_examples, n_dropped:
-    examples used at every shift and those dropped.
+    examples used at every shift and those dropped; model: "linear", or "pooled" from
+    statistics grouped by component.
     """
 
     grid: ShiftGrid
@@ -294,6 +335,7 @@ class AlignmentResult:
     n_examples: int
     n_dropped: int
     method: str
+    model: str = "linear"
 
 
 def _examples(
@@ -328,6 +370,7 @@ def shift_statistics(
     shift_block: int | None = None,
     chunk_cells: int = DEFAULT_CHUNK_CELLS,
     progress: Progress | None = None,
+    groups: ArrayLike | None = None,
 ) -> ShiftStats:
     """Statistics of examples (rows, cols, y) (m,) under shifts `shift_indices` of `grid`.
 
@@ -335,10 +378,16 @@ def shift_statistics(
     weight each. read_window: the only I/O, called once per chunk. method: one of METHODS;
     quantum: features are multiples of it (exact integer arithmetic), or None; shift_block:
     shifts gathered at once by "gather" (default: by memory); chunk_cells: longest side of a
-    chunk's bounding box; progress(fraction, message) after each chunk.
+    chunk's bounding box; progress(fraction, message) after each chunk; groups: the window
+    bands (c,) that are mixture memberships — then the sums are per component, an example
+    counting in the component of largest membership at its shifted cell (ties: the first),
+    each computed by `method` on the window with the other components' cells zeroed.
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; accepted: {', '.join(METHODS)}")
+    members = None if groups is None else np.asarray(groups, np.int64).reshape(-1)
+    if members is not None and not len(members):
+        raise ValueError("groups must name at least one membership band")
     rows_a, cols_a, y_a = _examples(rows, cols, y)
     idx = grid.indices(shift_indices)
     margin = grid.margin
@@ -352,18 +401,24 @@ def shift_statistics(
             raise ValueError(
                 f"read_window returned shape {window.shape}; expected (k, {height}, {width})"
             )
-        if acc and window.shape[0] != acc[1].shape[1]:
+        if acc and window.shape[0] != acc[1].shape[-1]:
             raise ValueError(
-                f"read_window returned {window.shape[0]} bands, then {acc[1].shape[1]}"
+                f"read_window returned {window.shape[0]} bands, then {acc[1].shape[-1]}"
             )
+        if members is not None and members.max(initial=-1) >= window.shape[0]:
+            raise ValueError(f"groups {members.tolist()} beyond the {window.shape[0]} bands")
         data, valid = window_arrays(window, quantum)
         local_r = rows_a[chunk.index] - chunk.row0
         local_c = cols_a[chunk.index] - chunk.col0
         keep = valid_at_every_shift(valid, margin, grid.offsets)[local_r, local_c]
         y_kept = y_a[chunk.index][keep]
-        parts = _chunk_stats(
-            data, local_r[keep], local_c[keep], y_kept, grid, idx, method, quantum, shift_block
-        )
+        args = (local_r[keep], local_c[keep], y_kept, grid, idx, method, quantum, shift_block)
+        if members is None:
+            parts = _chunk_stats(data, *args)
+        else:
+            winner = np.argmax(data[members], axis=0)
+            per_group = [_chunk_stats(data * (winner == g), *args) for g in range(len(members))]
+            parts = [np.stack(sums, axis=1) for sums in zip(*per_group, strict=True)]
         if acc:
             for total, part in zip(acc, parts, strict=True):
                 total += part
@@ -477,6 +532,7 @@ def alignment_from_stats(
         n_examples=int(stats.n),
         n_dropped=stats.n_dropped,
         method=method,
+        model="pooled" if stats.grouped else "linear",
     )
 
 
@@ -495,13 +551,16 @@ def search_alignment(
     quantum: float | None = None,
     progress: Progress | None = None,
     shift_block: int | None = None,
+    groups: ArrayLike | None = None,
 ) -> AlignmentResult:
     """The misalignment search over shifts within ±extent_m at step_m (default one cell).
 
     rows, cols (m,): scene cells of the examples (vehicle frame); y (m,): ln cost labels;
     alpha, noise_var: the learner's prior precision and s² = σ_l² + σ_g²; resolution: metres
     per cell; read_window: see `ReadWindow`; method, quantum, shift_block, progress: see
-    `shift_statistics`. Raises ValueError for no examples or none usable at every shift.
+    `shift_statistics`; groups: the membership bands — the `pooled` model's evidence instead
+    of the linear model's (`ShiftStats.log_evidence`). Raises ValueError for no examples or
+    none usable at every shift.
     """
     grid = ShiftGrid.from_metres(resolution, extent_m, step_m)
     stats = shift_statistics(
@@ -514,5 +573,6 @@ def search_alignment(
         quantum=quantum,
         shift_block=shift_block,
         progress=progress,
+        groups=groups,
     )
     return alignment_from_stats(grid, stats, alpha, noise_var, method)

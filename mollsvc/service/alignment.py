@@ -5,6 +5,13 @@ starts; shifts are searched around the mission's current offset, so the result's
 `best_offset_m` is the absolute offset (east, north metres) to apply. Features are the raw
 int8 stack values read through the paging cache (exact: value = q/127, `quantum`).
 
+The model that scores a shift: "pooled" (the default where the feature set has mixture
+memberships) — the shared linear model plus each component's deviation, an example's
+component read at its shifted cell — or "linear", the model on the mission's bands as
+first proposed; either with the mission's alpha, σ_l and σ_g, unit weight per example and
+a prior mean of 0, whatever the mission's learner. Measured (README): on the bundled
+scene the linear model's peak was 1 m east of the imposed shift, the pooled one's on it.
+
 Splitting: with the "runs" (default) and "fft" methods every part computes all shifts for
 a slice of the examples (the frozen ledger is in cell order, so a slice is a band of rows;
 cost follows the examples' windows); with "gather" every part computes a block of shifts
@@ -24,6 +31,7 @@ from rasterio.windows import Window
 from mollsvc.alignment import (
     DEFAULT_METHOD,
     METHODS,
+    MODELS,
     AlignmentResult,
     ShiftGrid,
     ShiftStats,
@@ -32,6 +40,7 @@ from mollsvc.alignment import (
     shift_statistics,
 )
 from mollsvc.errors import InvalidParameters
+from mollsvc.learning import FeatureMap
 from mollsvc.plots import png_figure
 from mollsvc.service.features import FEATURE_SCALE, feature_layer_name
 from mollsvc.service.missions import MissionService, shift_cells
@@ -46,11 +55,25 @@ MAX_PARTS = 16
 @dataclass(frozen=True)
 class AlignmentRequest:
     """extent_m: search ±extent_m east and north; step_m: the step (None: one cell);
-    method: "runs", "fft", "gather" or "auto" (the measured fastest, "runs")."""
+    method: "runs", "fft", "gather" or "auto" (the measured fastest, "runs"); model:
+    "linear", "pooled" or "auto" (pooled where the features have mixture memberships)."""
 
     extent_m: float = 6.3
     step_m: float | None = None
     method: str = "auto"
+    model: str = "auto"
+
+    def resolved_model(self, fmap: FeatureMap) -> str:
+        """The model for a mission of these features (`FeatureMap`)."""
+        if self.model != "auto" and self.model not in MODELS:
+            raise InvalidParameters(f"model must be auto or one of {', '.join(MODELS)}")
+        if self.model == "pooled" and not len(fmap.clusters):
+            raise InvalidParameters(
+                "the pooled model needs mixture membership bands among the mission's features"
+            )
+        if self.model == "auto":
+            return "pooled" if len(fmap.clusters) else "linear"
+        return self.model
 
     def grid(self, resolution: float) -> ShiftGrid:
         try:
@@ -92,13 +115,15 @@ def part_statistics(
     grid: ShiftGrid,
     method: str,
     part: dict,
+    model: str = "linear",
 ) -> ShiftStats:
-    """The statistics of one part (see `plan_parts`)."""
+    """The statistics of one part (see `plan_parts`) for `model` (resolved, one of MODELS)."""
     record = service.mission(mission_id)
     scene = service.scenes.open(record.scene)
     reader = scene.reader(feature_layer_name(record.featureset_id))
-    # the evidence of a shift is the linear model's on the mission's bands, whatever its learner
-    bands = service.feature_map(record).bands
+    # the evidence of a shift is `model`'s on the mission's bands, whatever its learner
+    fmap = service.feature_map(record)
+    bands = fmap.bands
     d_row, d_col = shift_cells(record.offset_x, record.offset_y, scene.grid.resolution)
     rows, cols = np.divmod(examples["cells"], scene.grid.width)
     y = examples["y"]
@@ -120,6 +145,7 @@ def part_statistics(
         shift_indices=shifts,
         method=method,
         quantum=FEATURE_SCALE,
+        groups=fmap.clusters if model == "pooled" else None,
     )
 
 
@@ -157,7 +183,16 @@ def finish_alignment(
     alpha = np.asarray(hyper.alpha, np.float64)
     noise_var = hyper.sigma_l**2 + hyper.sigma_g**2
     try:
-        return alignment_from_stats(grid, combine_shift_stats(parts), alpha, noise_var, method)
+        stats = combine_shift_stats(parts)
+    except ValueError as exc:
+        raise InvalidParameters(str(exc)) from None
+    if stats.grouped and alpha.ndim and alpha.size != stats.b.shape[2] * (stats.b.shape[1] + 1):
+        raise InvalidParameters(
+            "the pooled model needs one alpha, or one per pooled weight: search with the linear "
+            "model"
+        )
+    try:
+        return alignment_from_stats(grid, stats, alpha, noise_var, method)
     except ValueError as exc:
         raise InvalidParameters(str(exc)) from None
 
@@ -178,6 +213,7 @@ def result_json(result: AlignmentResult, base: tuple[float, float]) -> dict:
         "n_examples": result.n_examples,
         "n_dropped": result.n_dropped,
         "method": result.method,
+        "model": result.model,
         "grid": {
             "extent_m": grid.margin * grid.resolution,
             "step_m": grid.step_m,
@@ -239,9 +275,10 @@ def align_mission(
     record = service.mission(mission_id)
     grid = request.grid(service.scenes.open(record.scene).grid.resolution)
     method = request.resolved_method
+    model = request.resolved_model(service.feature_map(record))
     examples = freeze_examples(service, mission_id)
     parts = [
-        part_statistics(service, mission_id, examples, grid, method, part)
+        part_statistics(service, mission_id, examples, grid, method, part, model)
         for part in plan_parts(len(examples["y"]), grid, method)
     ]
     result = finish_alignment(service, mission_id, grid, method, parts)
