@@ -123,5 +123,7 @@ def test_alignment_of_an_empty_mission_is_refused(client):
     assert r.status_code == 422 and "no examples" in r.json()["detail"]
     r = client.post(f"/missions/{mission}/alignment", json={"extent_m": 1e9})
     assert r.status_code == 422
+    r = client.post(f"/missions/{mission}/alignment", json={"model": "experts"})
+    assert r.status_code == 422 and "model" in r.text
     r = client.post(f"/missions/{mission}/alignment/apply", json={})
     assert r.status_code == 422 and "offset_x" in r.json()["detail"]

@@ -10,7 +10,8 @@ memberships) — the shared linear model plus each component's deviation, an exa
 component read at its shifted cell — or "linear", the model on the mission's bands as
 first proposed; either with the mission's alpha, σ_l and σ_g, unit weight per example and
 a prior mean of 0, whatever the mission's learner. Measured (README): on the bundled
-scene the linear model's peak was 1 m east of the imposed shift, the pooled one's on it.
+scene the linear model's shift missed the imposed one by 1.2 m east, the pooled one's by
+0.05 m.
 
 Splitting: with the "runs" (default) and "fft" methods every part computes all shifts for
 a slice of the examples (the frozen ledger is in cell order, so a slice is a band of rows;
