@@ -111,6 +111,14 @@ def test_the_vehicle_is_never_in_a_lethal_cell_without_an_intervention(setup):
     assert result.lethal_entries > 0  # blind, it does run into buildings …
     assert max(seen) < LETHAL_COST  # … and every time it is put back and counted
     assert result.interventions == result.lethal_entries + result.stuck_events
+    # each is reported where it happened and where the operator put the vehicle
+    events = result.to_dict()["events"]
+    assert len(events) == result.interventions
+    lethal = [e for e in events if e["kind"] == "lethal"]
+    assert len(lethal) == result.lethal_entries
+    assert all(world.cost_at(*e["at"]) >= LETHAL_COST > world.cost_at(*e["to"]) for e in lethal)
+    times = [e["t_s"] for e in events]
+    assert times == sorted(times) and times[-1] <= result.time_s
 
 
 def test_with_a_perfect_prior_the_vehicle_drives_the_planners_optimum(setup, course):

@@ -109,6 +109,9 @@ class RunResult:
     """Positions (n, 2) x, y each tick; a NaN row where the operator moved the vehicle."""
     visited: NDArray[np.int64] = field(repr=False)
     """Planning cells (n, 2) whose centres the vehicle passed, in order, from the start's."""
+    events: list[dict] = field(default_factory=list, repr=False)
+    """The interventions in order: {"t_s", "kind" ("lethal" | "stuck"), "at": [x, y] where
+    the vehicle was, "to": [x, y] where the operator put it} (metres, scene CRS)."""
 
     @property
     def speed_mps(self) -> float:
@@ -125,6 +128,7 @@ class RunResult:
             "lethal_entries": self.lethal_entries,
             "stuck_events": self.stuck_events,
             "replans": self.replans,
+            "events": self.events,
         }
 
 
@@ -173,7 +177,7 @@ def drive(
     track = [pos.copy()]
     visited = [pmap.cell_of(*pos)]
     t, distance, tick = 0.0, 0.0, 0
-    lethal_entries = stuck_events = replans = 0
+    replans = 0
     path: NDArray[np.float64] | None = None
     next_plan, next_prior, next_push, next_far = 0.0, 0.0, 0.0, 0.0
     far_step = params.far_step(world.grid.resolution)
@@ -182,11 +186,10 @@ def drive(
     step = float(plan_weight(np.array(COST_MIN), pmap.objective, pmap.blocked_above))
     best_dist, best_pose, best_t = remaining[pmap.cell_of(*pos)], pos.copy(), 0.0
     planned_version = -1
+    events: list[dict] = []
     while t < params.max_time_s:
         if math.dist(pos, goal_xy) <= params.goal_radius_m:
-            return _result(
-                mode, True, t, distance, lethal_entries, stuck_events, replans, track, visited
-            )
+            return _result(mode, True, t, distance, replans, track, visited, events)
         # perceive (and teach the service what the vehicle sees nearby)
         samples = sensor.sense(pos[0], pos[1], rng)
         rows, cols = world.grid.xy_to_rowcol(samples[:, 0], samples[:, 1])
@@ -235,7 +238,7 @@ def drive(
         tick += 1
         t = tick * dt  # (not t += dt: no drift over thousands of ticks)
         if world.cost_at(*pos) >= LETHAL_COST:
-            lethal_entries += 1
+            events.append(_event(t, "lethal", pos, safe))
             pmap.mark_lethal(*pos)
             distance -= math.dist(pos, safe)
             pos, path = safe, None
@@ -244,14 +247,14 @@ def drive(
         if d < best_dist - step:  # 1 m of road closer
             best_dist, best_pose, best_t = d, pos.copy(), t
         elif t - best_t >= params.stuck_s:
-            stuck_events += 1
+            events.append(_event(t, "stuck", pos, best_pose))
             pos, path, best_t = best_pose.copy(), None, t
             track.append(np.full(2, np.nan))
             pmap.reveal(world.cost, pos[0], pos[1], params.guide_radius_m)
         track.append(pos.copy())
         if on_tick is not None:
             on_tick(t, pos)
-    return _result(mode, False, t, distance, lethal_entries, stuck_events, replans, track, visited)
+    return _result(mode, False, t, distance, replans, track, visited, events)
 
 
 def true_cost_to_go(
@@ -266,19 +269,31 @@ def true_cost_to_go(
     return cost_to_go(weight, goal_cell, resolution=pmap.resolution)
 
 
-def _result(mode, finished, t, distance, lethal, stuck, replans, track, visited) -> RunResult:
+def _result(mode, finished, t, distance, replans, track, visited, events) -> RunResult:
+    lethal = sum(e["kind"] == "lethal" for e in events)
     return RunResult(
         mode,
         finished,
         t,
         distance,
-        lethal + stuck,
+        len(events),
         lethal,
-        stuck,
+        len(events) - lethal,
         replans,
         np.array(track),
         np.array(visited, np.int64),
+        events,
     )
+
+
+def _event(t: float, kind: str, at: NDArray[np.float64], to: NDArray[np.float64]) -> dict:
+    """One intervention for `RunResult.events` (positions rounded to centimetres)."""
+    return {
+        "t_s": round(t, 2),
+        "kind": kind,
+        "at": [round(float(v), 2) for v in at],
+        "to": [round(float(v), 2) for v in to],
+    }
 
 
 def _keep(
