@@ -74,6 +74,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from mollsvc.alignment.kernels import (
+    WORK_ELEMENTS,
     fft_stats,
     gather_stats,
     runs_stats,
@@ -247,8 +248,22 @@ class ShiftStats:
         precision, scalar or one per weight (k, or k + k·c pooled); noise_var: s² = σ_l² +
         σ_g² (ln cost²)."""
         B = len(self.indices)
-        G, b = pooled_statistics(self.G, self.b) if self.grouped else (self.G, self.b)
-        return log_evidence(G, b, np.full(B, self.yy), np.full(B, self.n), alpha, noise_var)
+        if not self.grouped:
+            return log_evidence(
+                self.G, self.b, np.full(B, self.yy), np.full(B, self.n), alpha, noise_var
+            )
+        # the pooled statistics of a block of shifts at a time: d² floats each
+        _, c, k, _ = self.G.shape
+        block = max(1, WORK_ELEMENTS // (k + k * c) ** 2)
+        out = np.empty(B)
+        for start in range(0, B, block):
+            part = slice(start, min(start + block, B))
+            G, b = pooled_statistics(self.G[part], self.b[part])
+            n = len(G)
+            out[part] = log_evidence(
+                G, b, np.full(n, self.yy), np.full(n, self.n), alpha, noise_var
+            )
+        return out
 
 
 def pooled_statistics(
@@ -262,10 +277,9 @@ def pooled_statistics(
     B, c, k, _ = G.shape
     d = k + k * c
     pooled = np.zeros((B, d, d))
-    experts = np.zeros((B, k, c, k, c))
-    groups = np.arange(c)
-    experts[:, :, groups, :, groups] = np.moveaxis(G, 1, 0)  # (c, B, k, k) on the diagonal
-    pooled[:, k:, k:] = experts.reshape(B, k * c, k * c)
+    for g in range(c):
+        slots = k + np.arange(k) * c + g  # the expert weights of component g
+        pooled[:, slots[:, None], slots[None, :]] = G[:, g]
     cross = np.moveaxis(G, 1, -1).reshape(B, k, k * c)  # [j, l·c + g] = G_g[j, l]
     pooled[:, :k, :k] = G.sum(axis=1)
     pooled[:, :k, k:] = cross
