@@ -236,8 +236,8 @@ class PlanningMap:
         cost = np.where(np.isfinite(perceived), perceived, self.default_cost)
         weight = plan_weight(cost, self.objective, self.blocked_above)
         weight = np.where(np.isfinite(perceived) | ~np.isfinite(prior), weight, prior)
-        doubt = odds > 0
-        weight = np.where(doubt, np.maximum(weight, self._lethal_weight), weight)
+        if self.recheck_odds > 0:  # in doubt (0 < odds ≤ recheck_odds): a predicted obstacle
+            weight = np.where(odds > 0, np.maximum(weight, self._lethal_weight), weight)
         return np.where(odds > self.recheck_odds, np.inf, weight)
 
     @property
