@@ -102,6 +102,7 @@ def _cmd_scene_ingest(args: argparse.Namespace) -> int:
             gabor_wavelength_m=args.gabor_wavelength,
             window_m=args.window,
             context_m=args.context,
+            height_steps_m=args.height_steps,
             mixture_components=args.mixture_components,
             seed=args.seed,
         )
@@ -270,6 +271,13 @@ def build_parser(extra: Sequence[AddCommands] = ()) -> argparse.ArgumentParser:
         default=(),
         help="context windows (m, e.g. 1,3,10,20): intensity mean/std and CIELAB a*/b* means "
         "over each (default none)",
+    )
+    feats.add_argument(
+        "--height-steps",
+        type=metres_list,
+        default=FeatureParams.height_steps_m,
+        help="heights above ground (m) of the soft step features of a scene with a DSM and "
+        "a DTM (default 0.25,0.5,1,2,4,8; '' none)",
     )
     feats.add_argument("--mixture-components", type=int, default=FeatureParams.mixture_components)
     feats.add_argument("--seed", type=int, default=FeatureParams.seed)

@@ -68,7 +68,9 @@ def _scene(
         raise UsageError(f"--mixture-components must be ≥ 1, got {args.mixture_components}")
     try:
         params = FeatureParams(
-            mixture_components=args.mixture_components, context_m=tuple(args.context_m)
+            mixture_components=args.mixture_components,
+            context_m=tuple(args.context_m),
+            height_steps_m=tuple(args.height_steps),
         )
     except ValueError as exc:
         raise UsageError(str(exc)) from None
@@ -104,10 +106,12 @@ def _scene(
         fs_id = service.scenes.open(name).manifest.get("default_feature_set")
         differ = ["no feature set"]
         if fs_id:
-            held = service.featuresets.load(fs_id).params
+            held = service.featuresets.load(fs_id)
+            want = params.for_inputs(held.inputs)
             pairs = (
-                ("mixture components", held.mixture_components, params.mixture_components),
-                ("context windows (m)", list(held.context_m), list(params.context_m)),
+                ("mixture components", held.params.mixture_components, want.mixture_components),
+                ("context windows (m)", list(held.params.context_m), list(want.context_m)),
+                ("height steps (m)", list(held.params.height_steps_m), list(want.height_steps_m)),
             )
             differ = [f"{have} {what}, not {want}" for what, have, want in pairs if have != want]
         if differ:
@@ -763,6 +767,13 @@ def _scene_options(p: argparse.ArgumentParser) -> None:
         type=metres_list,
         default=(),
         help="context windows of the scene's feature set, e.g. 1,3,10,20 (m; default none)",
+    )
+    scene.add_argument(
+        "--height-steps",
+        type=metres_list,
+        default=FeatureParams.height_steps_m,
+        help="heights above ground of the soft step features of a scene with a DSM and a DTM "
+        "(m; default 0.25,0.5,1,2,4,8; '' none)",
     )
 
 

@@ -15,7 +15,7 @@ import pytest
 import rasterio
 from rasterio.windows import Window
 
-from mollsvc.features import BlockInputs, feature_stack, raw_features
+from mollsvc.features import BlockInputs, FeatureParams, feature_stack, raw_features
 from mollsvc.service.features import (
     FEATURE_NODATA,
     FEATURE_SCALE,
@@ -116,7 +116,8 @@ def test_a_feature_set_without_context_windows_keeps_its_id_and_one_with_them_ro
 ):
     """Feature sets saved before context windows existed have no "context_m" key: one
     without windows writes none (its id, a hash of the dict, is unchanged); one with them
-    keeps them through JSON."""
+    keeps them through JSON. Likewise height steps: a set of imagery holds none, whatever
+    the parameters asked for, and writes no key."""
     import dataclasses
     import json
 
@@ -125,6 +126,8 @@ def test_a_feature_set_without_context_windows_keeps_its_id_and_one_with_them_ro
     store, scene, _ = autzen_scene
     featureset = FeatureSetRegistry(store.data_dir).load(scene.manifest["default_feature_set"])
     assert "context_m" not in featureset.to_dict()["params"]
+    assert "height_steps_m" not in featureset.to_dict()["params"]
+    assert featureset.params.height_steps_m == () != FeatureParams().height_steps_m
     assert featureset.id == scene.manifest["default_feature_set"]
     params = dataclasses.replace(featureset.params, context_m=(1.0, 10.0))
     wider = dataclasses.replace(featureset, params=params)

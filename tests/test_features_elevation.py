@@ -9,9 +9,11 @@ import pytest
 import rasterio
 import scipy.ndimage as ndi
 
+from mollsvc.features import FeatureParams
 from mollsvc.features.elevation import (
     fill_missing,
     height_above_ground,
+    height_steps,
     roughness,
     slope_degrees,
 )
@@ -54,6 +56,21 @@ def test_height_above_ground_is_dsm_minus_dtm_and_matches_ign_ndsm(shared_data):
     above = dsm >= dtm
     np.testing.assert_allclose(hag[above], ndsm[above], atol=1e-5)
     assert hag.max() > 2.0  # real objects (trees, buildings) in the tile
+
+
+def test_height_steps_are_logistics_of_width_a_quarter_of_their_height():
+    hag = np.array([-3.0, 0.0, 0.25, 0.5, 0.75, 1.0, 2.0, 40.0, 1e6], np.float32)
+    steps = height_steps(hag, (0.5, 2.0))
+    assert [s.dtype for s in steps] == [np.float32, np.float32]
+    for t, step in zip((0.5, 2.0), steps, strict=True):
+        expected = [1.0 / (1.0 + math.exp(-(h - t) / (t / 4))) if h < 100 else 1.0 for h in hag]
+        np.testing.assert_allclose(step, expected, atol=1e-6)
+    np.testing.assert_allclose(steps[0][3], 0.5)  # half at its height
+    assert height_steps(hag, ()) == []
+    for bad in [(0.0,), (-1.0,), (1.0, 1.0), (float("inf"),)]:
+        with pytest.raises(ValueError, match="height steps"):
+            FeatureParams(height_steps_m=bad)
+    assert FeatureParams(height_steps_m=(1, 2)).height_steps_m == (1.0, 2.0)
 
 
 def test_roughness_is_the_window_std_of_the_surface(shared_data):

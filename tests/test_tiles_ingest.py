@@ -331,7 +331,9 @@ def test_a_scene_of_elevation_only_has_the_dsms_grid_and_texture_of_its_height(
         assert scene.grid.crs == ds.crs
     assert set(scene.layers) == {"dsm", "dtm", feature_layer(scene)}
     featureset = FeatureSetRegistry(tmp_path).load(scene.manifest["default_feature_set"])
-    assert featureset.raw_names == ("gabor", "mean_5m", "std_5m", "slope", "roughness", "hag")
+    steps = tuple(f"hag_over_{t:g}m" for t in (0.25, 0.5, 1, 2, 4, 8))
+    assert featureset.raw_names[:6] == ("gabor", "mean_5m", "std_5m", "slope", "roughness", "hag")
+    assert featureset.raw_names[6:] == steps
     hag = np.ma.getdata(whole(scene, "dsm")[0]).astype(np.float64) - np.ma.getdata(
         whole(scene, "dtm")[0]
     )
@@ -346,6 +348,18 @@ def test_a_scene_of_elevation_only_has_the_dsms_grid_and_texture_of_its_height(
         np.ma.getdata(feature)[1:-1, 1:-1], expected[1:-1, 1:-1], atol=0.5 * FEATURE_SCALE + 1e-5
     )
     assert hag.max() > 10  # a town: houses and trees stand out of the ground
+    # the step at 1 m, stored: the logistic of (hag − 1) / 0.25 rescaled with its range
+    k = featureset.raw_names.index("hag_over_1m")
+    lo, hi = featureset.low[k], featureset.high[k]
+    step = 1.0 / (1.0 + np.exp(-np.clip((hag - 1.0) / 0.25, -60, 60)))
+    stored = np.ma.getdata(
+        scene.reader(feature_layer(scene)).read_values(
+            Window(0, 0, scene.grid.width, scene.grid.height)
+        )[k]
+    )
+    expected = np.clip(2 * (step - lo) / (hi - lo) - 1, -1, 1)
+    np.testing.assert_allclose(stored, expected, atol=0.5 * FEATURE_SCALE + 1e-5)
+    assert (hag > 1.5).mean() > 0.2 and (hag < 0.5).mean() > 0.2  # both sides of the step
 
 
 def test_a_scene_with_neither_imagery_nor_elevation_is_refused(tmp_path):

@@ -1,4 +1,4 @@
-"""Elevation features: slope, roughness and height above ground.
+"""Elevation features: slope, roughness, height above ground and its soft steps.
 
 Inputs are (rows, cols) float32 elevations in metres on a grid of `resolution_m` metres.
 Exact away from the edges by the window radius (slope: 1 px); callers pad with a halo.
@@ -25,6 +25,16 @@ def roughness(surface: np.ndarray, size_px: int) -> np.ndarray:
 def height_above_ground(dsm: np.ndarray, dtm: np.ndarray) -> np.ndarray:
     """DSM − DTM in metres (objects: vegetation, buildings)."""
     return (dsm.astype(np.float32) - dtm.astype(np.float32)).astype(np.float32)
+
+
+def height_steps(hag: np.ndarray, steps_m: tuple[float, ...]) -> list[np.ndarray]:
+    """For each height t (m), a soft step of the height above ground `hag` (m): the
+    logistic 1 / (1 + exp(−(hag − t) / (t/4))), 0 well below t, ½ at t, 1 well above (float32)."""
+    out = []
+    for t in steps_m:
+        z = np.clip((hag.astype(np.float32) - np.float32(t)) * np.float32(4.0 / t), -60.0, 60.0)
+        out.append((1.0 / (1.0 + np.exp(-z))).astype(np.float32))
+    return out
 
 
 def fill_missing(elevation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

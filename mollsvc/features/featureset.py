@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +35,11 @@ class FeatureParams:
     - context_m: sides of further windows (m), each adding the intensity mean and std over
       it and, for colour imagery, the CIELAB a* and b* means (context around a cell: what
       surrounds water, a yard or a canopy); () none, as first proposed;
+    - height_steps_m: heights above ground (m) at each of which a soft step feature
+      `hag_over_<t>m` rises from 0 to 1 (a logistic of width t/4 m), on scenes with a DSM
+      and a DTM: a linear model of the height itself cannot tell 0.3 m of grass from 1 m of
+      shrub on a range of tens of metres; one weight per step can. An octave apart from
+      0.25 m (a kerb) to 8 m (a roof); () none, as before;
     - mixture_components / mixture_samples: Gaussian mixture size and fit subsample size;
     - range_percentiles: (low, high) percentiles of each raw feature mapped to -1 and 1;
     - seed: makes the subsample, and so the ranges and mixture, reproducible.
@@ -44,6 +49,7 @@ class FeatureParams:
     gabor_orientations: int = 10
     window_m: float = 5.0
     context_m: tuple[float, ...] = ()
+    height_steps_m: tuple[float, ...] = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0)
     mixture_components: int = 6
     mixture_samples: int = 20000
     range_percentiles: tuple[float, float] = (0.5, 99.5)
@@ -58,6 +64,18 @@ class FeatureParams:
             raise ValueError(f"context windows must be distinct and > 0 m, got {context}")
         if self.window_m in context:
             raise ValueError(f"context windows must differ from window_m ({self.window_m:g} m)")
+        steps = tuple(float(h) for h in self.height_steps_m)
+        object.__setattr__(self, "height_steps_m", steps)
+        if not all(math.isfinite(h) and h > 0 for h in steps) or len(set(steps)) != len(steps):
+            raise ValueError(f"height steps must be distinct and > 0 m, got {steps}")
+
+    def for_inputs(self, inputs: tuple[str, ...]) -> FeatureParams:
+        """These parameters as a feature set of `inputs` holds them: without both a DSM and
+        a DTM there is no height above ground, so no height steps (and a set of imagery
+        keeps the id it had before height steps existed)."""
+        if {"dsm", "dtm"} <= set(inputs) or not self.height_steps_m:
+            return self
+        return replace(self, height_steps_m=())
 
     def gabor_wavelength_px(self, resolution_m: float) -> float:
         """Wavelength in pixels (at least 3 px, so the bank stays below Nyquist)."""
@@ -116,6 +134,10 @@ class FeatureSet:
             params["context_m"] = list(params["context_m"])
         else:  # absent, as before context windows existed: the id of such a set is unchanged
             del params["context_m"]
+        if params["height_steps_m"]:
+            params["height_steps_m"] = list(params["height_steps_m"])
+        else:  # likewise for height steps
+            del params["height_steps_m"]
         return {
             "format_version": self.format_version,
             "params": params,
@@ -136,6 +158,7 @@ class FeatureSet:
         params = dict(d["params"])
         params["range_percentiles"] = tuple(params["range_percentiles"])
         params["context_m"] = tuple(params.get("context_m", ()))
+        params["height_steps_m"] = tuple(params.get("height_steps_m", ()))
         return cls(
             FeatureParams(**params),
             tuple(d["inputs"]),

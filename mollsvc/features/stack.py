@@ -10,7 +10,8 @@ Raw features (on the scene grid, float32):
 - context, for every window c of `context_m`: mean_<c>m and std_<c>m of the intensity and,
   for colour imagery, lab_a_<c>m and lab_b_<c>m, the CIELAB a*/b* means;
 - elevation: slope (degrees, of the ground: DTM, else DEM, else DSM), roughness (std of the
-  surface: DSM, else DEM, else DTM, over the window), hag (DSM − DTM, when both are given).
+  surface: DSM, else DEM, else DTM, over the window), hag (DSM − DTM, when both are given)
+  and, for each height t of `height_steps_m`, hag_over_<t>m (a soft step of hag at t).
 The stack is the raw features rescaled to [-1, 1], the mixture memberships, and a constant 1.
 """
 
@@ -21,7 +22,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from mollsvc.features.colour import grey_intensity, hsv_features, lab_ab, ndvi
-from mollsvc.features.elevation import height_above_ground, roughness, slope_degrees
+from mollsvc.features.elevation import (
+    height_above_ground,
+    height_steps,
+    roughness,
+    slope_degrees,
+)
 from mollsvc.features.featureset import FeatureParams, FeatureSet
 from mollsvc.features.texture import gabor_max_response, odd_window, window_mean_std
 
@@ -64,6 +70,7 @@ def raw_feature_names(inputs: tuple[str, ...], params: FeatureParams) -> tuple[s
         names += ["slope", "roughness"]
     if "dsm" in inputs and "dtm" in inputs:
         names.append("hag")
+        names += [f"hag_over_{t:g}m" for t in params.height_steps_m]
     return tuple(names)
 
 
@@ -96,7 +103,9 @@ def raw_features(block: BlockInputs, params: FeatureParams, resolution_m: float)
         out.append(slope_degrees(ground, resolution_m))
         out.append(roughness(_surface(block), window))
     if block.dsm is not None and block.dtm is not None:
-        out.append(height_above_ground(block.dsm, block.dtm))
+        hag = height_above_ground(block.dsm, block.dtm)
+        out.append(hag)
+        out += height_steps(hag, params.height_steps_m)
     return np.stack(out).astype(np.float32, copy=False)
 
 

@@ -206,7 +206,7 @@ def fit_feature_set(
     (`_fit_samples`). `fit_and_compute_features` fits the same set and also computes it."""
     _tune_for_blocks()
     inputs = _fit_inputs(scene)
-    params = params or FeatureParams()
+    params = (params or FeatureParams()).for_inputs(inputs)
     with one_blas_thread(), ThreadPoolExecutor(workers, thread_name_prefix="fit") as pool:
         return _fitted_set(params, inputs, *_fit_samples(scene, params, inputs, pool, progress))
 
@@ -287,8 +287,8 @@ def fit_and_compute_features(
     core), the other computes the raw features of the first blocks, which do not depend on
     the fit. Same feature set and layer as the two calls in turn."""
     _tune_for_blocks()
-    params = params or FeatureParams()
     inputs = _fit_inputs(scene)
+    params = (params or FeatureParams()).for_inputs(inputs)
     with one_blas_thread(), ThreadPoolExecutor(workers, thread_name_prefix="features") as pool:
         sampled = _fit_samples(scene, params, inputs, pool, lambda f, m: progress(0.1 * f, m))
         fitted = pool.submit(_fitted_set, params, inputs, *sampled)

@@ -179,8 +179,11 @@ def register_sample_scene(
     (e.g. `dubai-sample-gmm12` for 12 mixture components)."""
     sample = sample_scene()
     name = sample.name
-    if params is not None and params != FeatureParams():
-        name = f"{sample.name}-{params_tag(params)}"
+    imagery = ("image",)  # parameters only elevation uses do not make another scene
+    params = params.for_inputs(imagery) if params is not None else None
+    default = FeatureParams().for_inputs(imagery)
+    if params is not None and params != default:
+        name = f"{sample.name}-{params_tag(params, default)}"
     if not store.exists(name):
         ingest(
             store,
@@ -195,14 +198,18 @@ def register_sample_scene(
     return name
 
 
-def params_tag(params: FeatureParams) -> str:
-    """A short name for feature parameters other than the defaults: `gmm<n>` when only the
-    mixture size differs, else a hash of the parameters."""
-    default = asdict(FeatureParams())
-    differ = {k: v for k, v in asdict(params).items() if v != default[k]}
+def params_tag(params: FeatureParams, default: FeatureParams | None = None) -> str:
+    """A short name for feature parameters other than `default` (the defaults): `gmm<n>`
+    when only the mixture size differs, else a hash of the parameters (without height
+    steps when there are none, so names given before they existed stay)."""
+    base = asdict(default or FeatureParams())
+    differ = {k: v for k, v in asdict(params).items() if v != base[k]}
     if set(differ) == {"mixture_components"}:
         return f"gmm{differ['mixture_components']}"
-    text = json.dumps(asdict(params), sort_keys=True)
+    fields = asdict(params)
+    if not fields["height_steps_m"]:
+        del fields["height_steps_m"]
+    text = json.dumps(fields, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:8]
 
 
