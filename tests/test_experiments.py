@@ -274,6 +274,9 @@ def test_a_scene_given_as_files_is_not_reused_with_another_mixture_size(
     assert f"scene image_part_001 is there with {held} mixture components, not 4" in err
     assert main([*argv, "--context-m", "2"]) == 2
     assert "with [] context windows (m), not [2.0]" in capsys.readouterr().err
+    # height steps are features of elevation: imagery holds none, so asking for others is
+    # the same scene (the run goes ahead)
+    assert main([*argv, "--height-steps", "1"]) == 0
 
 
 def test_context_windows_that_cannot_be_computed_are_refused_before_any_ingest(tmp_path, capsys):
@@ -307,6 +310,14 @@ def test_table1_on_a_lidar_scene_of_elevation_only(tmp_path, capsys, shared_data
         assert image.format == "PNG"
     assert main([*argv[:6], *lidar[:2]]) == 2  # elevation without labels
     assert "needs --labels and --legend" in capsys.readouterr().err
+    featureset = MissionService.open(str(tmp_path / "data")).featuresets.load(
+        scene.manifest["default_feature_set"]
+    )
+    assert featureset.raw_names[-6:] == tuple(f"hag_over_{t:g}m" for t in (0.25, 0.5, 1, 2, 4, 8))
+    assert main([*argv, "--height-steps", "1"]) == 2  # the scene holds other steps
+    assert "with [0.25, 0.5, 1.0, 2.0, 4.0, 8.0] height steps (m), not [1.0]" in (
+        capsys.readouterr().err
+    )
 
 
 def test_learning_curve_on_lidar_with_a_hand_trained_baseline_from_other_tiles(
