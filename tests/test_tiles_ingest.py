@@ -362,6 +362,37 @@ def test_a_scene_of_elevation_only_has_the_dsms_grid_and_texture_of_its_height(
     assert (hag > 1.5).mean() > 0.2 and (hag < 0.5).mean() > 0.2  # both sides of the step
 
 
+def test_a_lidar_scene_without_height_steps_stores_and_reloads_the_features_it_had_before(
+    tmp_path, shared_data
+):
+    """`height_steps_m=()` gives the elevation features as they were before the steps: its
+    feature set writes no key, so a set saved then reads back as one without steps, whose
+    raw features are recomputed by the same names."""
+    import dataclasses
+    import json
+
+    from mollsvc.features import FeatureSet
+    from mollsvc.features.stack import raw_feature_names
+
+    folder = shared_data / "ign_lidarhd"
+    scene = ingest(
+        SceneStore(tmp_path),
+        "lidar",
+        [
+            InputRaster("dsm", folder / "derived_0292_6833_dsm_2p5m.tif"),
+            InputRaster("dtm", folder / "derived_0292_6833_dtm_2p5m.tif"),
+        ],
+        params=dataclasses.replace(FAST, height_steps_m=()),
+    )
+    featureset = FeatureSetRegistry(tmp_path).load(scene.manifest["default_feature_set"])
+    saved = featureset.to_dict()
+    assert "height_steps_m" not in saved["params"]
+    assert featureset.raw_names == ("gabor", "mean_5m", "std_5m", "slope", "roughness", "hag")
+    back = FeatureSet.from_dict(json.loads(json.dumps(saved)))
+    assert back.params.height_steps_m == () and back.id == featureset.id
+    assert raw_feature_names(back.inputs, back.params) == back.raw_names
+
+
 def test_a_scene_with_neither_imagery_nor_elevation_is_refused(tmp_path):
     with pytest.raises(InvalidInput, match=r"give imagery .* or elevation"):
         ingest(SceneStore(tmp_path), "x", [], features=False)
