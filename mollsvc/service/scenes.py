@@ -176,7 +176,8 @@ def register_sample_scene(
 ) -> str:
     """Ingest the bundled sample scene into `store` unless it is there; returns its name.
     With feature `params` other than the defaults it is its own scene, named after them
-    (e.g. `dubai-sample-gmm12` for 12 mixture components)."""
+    (e.g. `dubai-sample-gmm12` for 12 mixture components); parameters only elevation uses
+    (height steps) do not count: the sample is imagery."""
     sample = sample_scene()
     name = sample.name
     imagery = ("image",)  # parameters only elevation uses do not make another scene
