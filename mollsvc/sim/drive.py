@@ -101,9 +101,6 @@ class RunResult:
     finished: bool
     time_s: float
     distance_m: float
-    interventions: int
-    lethal_entries: int
-    stuck_events: int
     replans: int
     track: NDArray[np.float64] = field(repr=False)
     """Positions (n, 2) x, y each tick; a NaN row where the operator moved the vehicle."""
@@ -112,6 +109,18 @@ class RunResult:
     events: list[dict] = field(default_factory=list, repr=False)
     """The interventions in order: {"t_s", "kind" ("lethal" | "stuck"), "at": [x, y] where
     the vehicle was, "to": [x, y] where the operator put it} (metres, scene CRS)."""
+
+    @property
+    def interventions(self) -> int:
+        return len(self.events)
+
+    @property
+    def lethal_entries(self) -> int:
+        return sum(e["kind"] == "lethal" for e in self.events)
+
+    @property
+    def stuck_events(self) -> int:
+        return sum(e["kind"] == "stuck" for e in self.events)
 
     @property
     def speed_mps(self) -> float:
@@ -270,19 +279,8 @@ def true_cost_to_go(
 
 
 def _result(mode, finished, t, distance, replans, track, visited, events) -> RunResult:
-    lethal = sum(e["kind"] == "lethal" for e in events)
     return RunResult(
-        mode,
-        finished,
-        t,
-        distance,
-        len(events),
-        lethal,
-        len(events) - lethal,
-        replans,
-        np.array(track),
-        np.array(visited, np.int64),
-        events,
+        mode, finished, t, distance, replans, np.array(track), np.array(visited, np.int64), events
     )
 
 
