@@ -30,10 +30,11 @@ def height_above_ground(dsm: np.ndarray, dtm: np.ndarray) -> np.ndarray:
 def height_steps(hag: np.ndarray, steps_m: tuple[float, ...]) -> list[np.ndarray]:
     """For each height t (m), a soft step of the height above ground `hag` (m): the
     logistic 1 / (1 + exp(−(hag − t) / (t/4))), 0 well below t, ½ at t, 1 well above (float32)."""
+    height = np.asarray(hag, np.float32)  # no copy for the float32 DSM − DTM
     out = []
     for t in steps_m:
-        z = np.clip((hag.astype(np.float32) - np.float32(t)) * np.float32(4.0 / t), -60.0, 60.0)
-        out.append((1.0 / (1.0 + np.exp(-z))).astype(np.float32))
+        z = np.clip((height - np.float32(t)) * np.float32(4.0 / t), -60.0, 60.0)
+        out.append((1.0 / (1.0 + np.exp(-z))).astype(np.float32, copy=False))
     return out
 
 
