@@ -1,4 +1,5 @@
-"""Learner benchmarks: updates vs river, prediction with σ_p vs naive einsum, ARD vs sklearn.
+"""Learner benchmarks: updates vs river, prediction with σ_p vs naive einsum, the median vs
+the mean, ARD vs sklearn.
 
 Run: .venv/bin/python benchmarks/bench_learning.py
 Prints one table (case, ours, reference, ratio = how many times faster ours is), then the
@@ -17,6 +18,7 @@ from river.linear_model import BayesianLinearRegression
 from sklearn.linear_model import ARDRegression
 from threadpoolctl import threadpool_limits
 
+from mollsvc.costs import LOG_COST_MAX, LOG_COST_MIN, LOG_COST_THRESHOLDS
 from mollsvc.learning import BayesianLinearModel, SufficientStats, ard
 
 THREADS = 2
@@ -120,6 +122,39 @@ def bench_predict(rows: list, notes: list) -> None:
     )
 
 
+def bench_median(rows: list, notes: list) -> None:
+    """Serving the median of the threshold regressions against serving the mean, the same
+    model and features (float32, as the service's decoded path); learning with the
+    thresholds against without."""
+    n, k = 2_000_000, 20
+    rng = np.random.default_rng(4)
+    Xt = features(100_000, k, rng)
+    yt = np.clip(Xt @ rng.normal(0, 1, k) + 5.0, LOG_COST_MIN, LOG_COST_MAX)
+    kw = {"alpha": ALPHA, "sigma_l": SIGMA_L, "sigma_g": SIGMA_G}
+    label_range = (LOG_COST_MIN, LOG_COST_MAX)
+
+    def learn(thresholds) -> BayesianLinearModel:
+        stats = SufficientStats.zeros(k, thresholds)
+        point = "mean" if thresholds is None else "median"
+        model = BayesianLinearModel(k, stats=stats, point=point, label_range=label_range, **kw)
+        return model.learn(Xt, yt)
+
+    t_learn_median = best_time(lambda: learn(LOG_COST_THRESHOLDS).posterior())
+    t_learn_mean = best_time(lambda: learn(None).posterior())
+    rows.append((f"learn + posterior 100k×{k}, 32 thresholds", t_learn_median, t_learn_mean, "s"))
+    median, mean = learn(LOG_COST_THRESHOLDS), learn(None)
+    X = features(n, k, rng, np.float32)
+    t_median = best_time(lambda: median.predict(X), repeat=3)
+    t_mean = best_time(lambda: mean.predict(X), repeat=3)
+    rows.append(
+        (f"predict median+σ_p {n // 10**6}M×{k} float32", n / t_median, n / t_mean, "cells/s")
+    )
+    notes.append(
+        "median rows: the reference is the same model serving the mean (no thresholds); "
+        f"{len(LOG_COST_THRESHOLDS)} thresholds, the ratio is what the median costs"
+    )
+
+
 def bench_ard(rows: list, notes: list) -> None:
     n, k, n_relevant = 100_000, 33, 14
     rng = np.random.default_rng(3)
@@ -171,6 +206,7 @@ def main() -> None:
     with threadpool_limits(limits=THREADS):
         bench_updates(rows, notes)
         bench_predict(rows, notes)
+        bench_median(rows, notes)
         bench_ard(rows, notes)
     notes.append(
         f"1-min load average {load_before:.1f} before, {os.getloadavg()[0]:.1f} after "

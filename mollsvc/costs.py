@@ -24,6 +24,10 @@ LOG_COST_MIN = math.log(COST_MIN)
 LOG_COST_MAX = math.log(COST_MAX)
 """ln(COST_MAX), the largest log cost."""
 
+LOG_COST_THRESHOLDS = np.linspace(LOG_COST_MIN, LOG_COST_MAX, 34)[1:-1]
+"""ln-cost thresholds (32,) of a median-serving learner's regressions of 1[ln cost ≤ t]:
+evenly spaced inside the log range (0.25 apart), none fitted to a cost table."""
+
 COST_REJECT_ABOVE = 1e6
 """Reported costs above this are treated as garbage (sentinels, overflow), not as lethal.
 

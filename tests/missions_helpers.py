@@ -264,6 +264,29 @@ def dense_posterior(stats, alpha, noise_var: float) -> tuple[np.ndarray, np.ndar
     return V @ stats.b / noise_var, V
 
 
+def reference_cdf(cdf: np.ndarray, grid: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """F (n,) at values (n,) of the piecewise-linear distribution functions given by
+    estimates cdf (n, T) at the interior points of grid (T + 2,): clipped to [0, 1], made
+    non-decreasing, 0 and 1 at the grid's ends; evaluated by np.interp."""
+    out = []
+    for row, v in zip(cdf, values, strict=True):
+        F = np.maximum.accumulate(np.clip(np.concatenate([[0.0], row, [1.0]]), 0, 1))
+        out.append(np.interp(v, grid, F))
+    return np.array(out)
+
+
+def reference_median(cdf: np.ndarray, grid: np.ndarray, fine: int = 90001) -> np.ndarray:
+    """Medians (n,) of the distribution functions of `reference_cdf`: the first point of a
+    fine grid where F reaches ½ — a search, not the service's crossing formula."""
+    values = np.linspace(grid[0], grid[-1], fine)
+    return np.array(
+        [
+            values[np.argmax(reference_cdf(np.tile(row, (fine, 1)), grid, values) >= 0.5)]
+            for row in cdf
+        ]
+    )
+
+
 # --- a random sample log on a patch of the scene ----------------------------------------------
 
 

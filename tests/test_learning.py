@@ -12,6 +12,7 @@ import io
 import numpy as np
 import pytest
 import scipy.stats
+from missions_helpers import reference_median
 from sklearn.linear_model import ARDRegression, BayesianRidge
 
 from mollsvc.learning import (
@@ -423,6 +424,144 @@ def test_model_serialisation_round_trips_exactly_through_npz(alpha):
     back.unlearn(X, y).learn(X[::3], y[::3])
     model.unlearn(X, y).learn(X[::3], y[::3])
     np.testing.assert_array_equal(back.stats.G, model.stats.G)
+
+
+# --- the median of threshold regressions ------------------------------------------------
+
+THRESHOLDS = np.linspace(2.5, 11.5, 19)[1:-1]  # 17 thresholds 0.5 apart, not the service's
+LABEL_RANGE = (2.5, 11.5)
+
+
+def median_model(n_features: int, **kw) -> BayesianLinearModel:
+    stats = SufficientStats.zeros(n_features, THRESHOLDS)
+    return BayesianLinearModel(
+        n_features, stats=stats, point="median", label_range=LABEL_RANGE, **kw
+    )
+
+
+def test_threshold_regressions_are_ridge_regressions_of_the_indicators_sharing_the_gram():
+    """Each column of the cdf is the posterior mean of 1[y ≤ t] under the model's prior
+    precision and noise, with the prior step 1[y0 ≤ t] on the constant weight: solved
+    here with an explicit inverse per threshold, weights and a correlation weight on."""
+    X, y, _ = make_data(500, 5, seed=71)
+    w = np.random.default_rng(72).uniform(0.2, 2.0, 500)
+    alpha = np.array([0.3, 0.5, 1.0, 2.0, 4.0])
+    model = median_model(
+        5,
+        alpha=alpha,
+        sigma_l=0.45,
+        sigma_g=0.3,
+        example_weight=0.4,
+        prior_mean=5.2,
+        constant_weights=[0],
+    )
+    model.learn(X, y, w)
+    s2 = 0.45**2 + 0.3**2
+    lam = np.diag(alpha) + 0.4 * (X.T * w) @ X / s2
+    for j, t in enumerate(THRESHOLDS):
+        m = np.zeros(5)
+        m[0] = float(t >= 5.2)
+        u = (y <= t).astype(float)
+        expected = m + np.linalg.inv(lam) @ (0.4 * (X.T * w) @ (u - X @ m)) / s2
+        np.testing.assert_allclose(model.posterior().cdf[:, j], expected, atol=1e-10)
+    np.testing.assert_allclose(
+        model.predict(X[:40])[0],
+        reference_median(X[:40] @ model.posterior().cdf, model.posterior().cdf_grid),
+        atol=2e-4,
+    )
+
+
+def test_the_median_picks_one_of_two_levels_where_the_mean_falls_between_them():
+    """Labels at two levels (ln 10 000 a canopy, ln 65 535 a roof) with the same features:
+    the mean serves neither; the median serves the more frequent level, to within a
+    threshold spacing, and the median of a one-level group is that level."""
+    rng = np.random.default_rng(73)
+    n = 3000
+    group = rng.random(n) < 0.5
+    X = np.column_stack([np.ones(n), group.astype(float)])
+    roof = rng.random(n) < 0.65
+    y = np.where(group, np.where(roof, 11.09, 9.21), 4.0) + 0.05 * rng.normal(size=n)
+    median = median_model(2, alpha=1e-3, sigma_l=0.5, sigma_g=0.2).learn(X, y)
+    mean = BayesianLinearModel(2, alpha=1e-3, sigma_l=0.5, sigma_g=0.2).learn(X, y)
+    cells = np.array([[1.0, 1.0], [1.0, 0.0]])
+    mu_median, sd_median = median.predict(cells)
+    mu_mean, sd_mean = mean.predict(cells)
+    assert 9.9 < mu_mean[0] < 10.6  # between the levels, wrong for both
+    assert abs(mu_median[0] - np.median(y[group])) < 0.5
+    assert abs(mu_median[1] - np.median(y[~group])) < 0.5
+    np.testing.assert_array_equal(sd_median, sd_mean)  # σ_p is the Gaussian model's
+
+
+def test_an_untrained_median_model_serves_the_threshold_interval_of_its_prior_mean():
+    """No examples: the cdf is the prior step at y0, so the median is the middle of the
+    thresholds' interval holding y0 (the mean serves y0 itself); a prior mean of 0 (below
+    every threshold) serves the bottom of the range."""
+    model = median_model(3, prior_mean=5.2, constant_weights=[0])
+    X = np.column_stack([np.ones(4), np.linspace(-1, 1, 4), np.zeros(4)])
+    np.testing.assert_allclose(model.predict(X)[0], 5.25)
+    zero = median_model(3, constant_weights=[0])
+    np.testing.assert_allclose(zero.predict(X)[0], 2.5 + 0.25)
+
+
+def test_unlearning_every_example_restores_the_median_models_prior():
+    X, y, _ = make_data(400, 4, seed=74)
+    model = median_model(
+        4, alpha=0.5, sigma_l=0.4, sigma_g=0.2, prior_mean=4.1, constant_weights=[0]
+    )
+    before = model.predict(X[:20])[0]
+    model.learn(X[:150], y[:150]).learn(X[150:], y[150:])
+    assert np.abs(model.predict(X[:20])[0] - before).max() > 0.2
+    for i in range(0, 400, 50):
+        model.unlearn(X[i : i + 50], y[i : i + 50])
+    np.testing.assert_allclose(model.stats.below, 0.0, atol=1e-12)
+    np.testing.assert_allclose(model.predict(X[:20])[0], before, atol=1e-9)
+
+
+def test_median_on_stored_int8_features_equals_the_median_on_decoded_ones():
+    X, y, _ = make_data(300, 6, seed=75)
+    model = median_model(6, alpha=0.3, sigma_l=0.4, sigma_g=0.25).learn(X[:80], y[:80])
+    rng = np.random.default_rng(76)
+    stored = rng.integers(-127, 128, (6, 61, 47)).astype(np.int8)
+    scale, offset = rng.uniform(0.005, 0.02, 6), rng.uniform(-0.5, 0.5, 6)
+    Q = stored.reshape(6, -1).T * scale + offset
+    mu, sd = model.predict_stored(stored, scale, offset)
+    dense_mu, dense_sd = model.predict(Q)
+    np.testing.assert_allclose(mu.ravel(), dense_mu, atol=2e-4)
+    np.testing.assert_allclose(sd.ravel(), dense_sd, rtol=2e-6)
+    mean_only = model.predict_stored(stored, scale, offset, return_std=False)
+    np.testing.assert_allclose(mean_only, mu, atol=1e-6)
+    np.testing.assert_allclose(model.predict(Q, return_std=False), dense_mu, atol=1e-12)
+
+
+def test_a_median_model_round_trips_and_statistics_saved_without_thresholds_serve_the_mean():
+    X, y, _ = make_data(200, 4, seed=77)
+    model = median_model(4, alpha=0.7, sigma_l=0.3, sigma_g=0.2).learn(X, y)
+    back = BayesianLinearModel.from_arrays(model.to_arrays())
+    assert back.point == "median" and back.label_range == LABEL_RANGE
+    np.testing.assert_array_equal(back.stats.below, model.stats.below)
+    np.testing.assert_array_equal(back.predict(X[:30])[0], model.predict(X[:30])[0])
+    old = {k: v for k, v in model.to_arrays().items() if k not in ("thresholds", "below")}
+    k = 4
+    old["compensation"] = np.delete(old["compensation"], np.s_[k * k + 2 * k : -3])
+    legacy = BayesianLinearModel.from_arrays(old)
+    assert legacy.stats.thresholds.size == 0 and not legacy.serves_median
+    mean = BayesianLinearModel(4, alpha=0.7, sigma_l=0.3, sigma_g=0.2).learn(X, y)
+    np.testing.assert_allclose(legacy.predict(X[:30])[0], mean.predict(X[:30])[0], atol=1e-12)
+
+
+def test_median_options_are_validated():
+    with pytest.raises(ValueError, match="point must be one of"):
+        BayesianLinearModel(2, point="mode")
+    with pytest.raises(ValueError, match="label_range"):
+        BayesianLinearModel(2, point="median")
+    with pytest.raises(ValueError, match="enclose the thresholds"):
+        median_model(2).__class__(
+            2, stats=SufficientStats.zeros(2, THRESHOLDS), point="median", label_range=(3, 11)
+        )
+    with pytest.raises(ValueError, match="increasing"):
+        SufficientStats.zeros(2, [3.0, 3.0])
+    with pytest.raises(ValueError, match="other thresholds"):
+        _ = SufficientStats.zeros(2, THRESHOLDS) + SufficientStats.zeros(2)
 
 
 # --- per-cluster experts ---------------------------------------------------------------

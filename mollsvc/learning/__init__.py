@@ -2,6 +2,7 @@
 
 from mollsvc.learning.ard import ARDResult, ard
 from mollsvc.learning.blr import (
+    POINT_ESTIMATES,
     BayesianLinearModel,
     GroupNoise,
     Posterior,
@@ -14,6 +15,7 @@ from mollsvc.learning.expansion import LEARNERS, FeatureMap
 
 __all__ = [
     "LEARNERS",
+    "POINT_ESTIMATES",
     "ARDResult",
     "BayesianLinearModel",
     "EvidenceProfile",

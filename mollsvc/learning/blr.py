@@ -24,8 +24,12 @@ from numpy.typing import ArrayLike, NDArray
 
 from mollsvc.learning.evidence import EvidenceProfile, log_evidence, prior_precision
 from mollsvc.learning.kernels import predict_stored_cells
+from mollsvc.learning.median import median_from_cdf
 
 Array = NDArray[np.float64]
+
+POINT_ESTIMATES = ("mean", "median")
+"""What a model serves as its prediction μ (`BayesianLinearModel(point=…)`)."""
 
 DEFAULT_CHUNK_ROWS = 65536
 """Rows per block in `predict`: keeps temporaries at ~k·0.5 MB while BLAS stays efficient."""
@@ -47,8 +51,12 @@ class SufficientStats:
     the 0/1 indicator of a group of examples (an expert's constant), q_j is the group's own
     Σ w y², which a noise variance per group needs (`GroupNoise`). Statistics saved before q
     existed have q = NaN (unknown; rebuilding them from the ledger restores it).
+    thresholds (T,), increasing label values (ln cost), and below (k, T) = Σ w x 1[y ≤ t]:
+    the right-hand sides of regressions of the indicators 1[y ≤ t] on the same features,
+    which share G — the label's distribution function at each threshold, from which a model
+    serves a median (`BayesianLinearModel(point="median")`); T = 0 (the default) keeps none.
     Each is the high part (the float64 rounding) of a double-double accumulator whose low
-    parts live in `compensation` (packed as G, b, q, yy, n, sy). Accumulation error is then
+    parts live in `compensation` (packed as G, b, q, below, yy, n, sy). Accumulation error is then
     ~1e-32 of the magnitudes added, so unlearning what was learned, in any order, restores
     the statistics to float64 rounding instead of leaving drift that grows with the number of
     updates and that the posterior amplifies once most of the data is gone.
@@ -61,6 +69,8 @@ class SufficientStats:
     sy: float = 0.0
     compensation: Array | None = field(default=None, repr=False)
     q: Array | None = None
+    thresholds: Array | None = None
+    below: Array | None = None
 
     def __post_init__(self) -> None:
         self.G = np.array(self.G, dtype=np.float64)
@@ -71,8 +81,17 @@ class SufficientStats:
         self.q = np.zeros(k) if self.q is None else np.array(self.q, dtype=np.float64)
         if self.q.shape != (k,):
             raise ValueError(f"need q ({k},), got {self.q.shape}")
+        thr = np.zeros(0) if self.thresholds is None else self.thresholds
+        self.thresholds = np.array(thr, dtype=np.float64).reshape(-1)
+        t = self.thresholds.size
+        if not (np.isfinite(self.thresholds).all() and (np.diff(self.thresholds) > 0).all()):
+            raise ValueError("thresholds must be finite and increasing")
+        below = np.zeros((k, t)) if self.below is None else self.below
+        self.below = np.array(below, dtype=np.float64)
+        if self.below.shape != (k, t):
+            raise ValueError(f"need below ({k}, {t}), got {self.below.shape}")
         self.yy, self.n, self.sy = float(self.yy), float(self.n), float(self.sy)
-        size = k * k + 2 * k + 3
+        size = k * k + 2 * k + k * t + 3
         if self.compensation is None:
             self.compensation = np.zeros(size)
         self.compensation = np.array(self.compensation, dtype=np.float64)
@@ -82,9 +101,9 @@ class SufficientStats:
         self.version = 0
 
     @classmethod
-    def zeros(cls, k: int) -> Self:
-        """Statistics of no data for k features."""
-        return cls(np.zeros((k, k)), np.zeros(k))
+    def zeros(cls, k: int, thresholds: ArrayLike | None = None) -> Self:
+        """Statistics of no data for k features (and the indicators at `thresholds`)."""
+        return cls(np.zeros((k, k)), np.zeros(k), thresholds=thresholds)
 
     @property
     def k(self) -> int:
@@ -114,13 +133,25 @@ class SufficientStats:
         """Statistics of the union of both data sets."""
         if other.k != self.k:
             raise ValueError(f"cannot add statistics of {other.k} features to {self.k}")
+        if not np.array_equal(other.thresholds, self.thresholds):
+            raise ValueError("cannot add statistics of indicators at other thresholds")
         out = self.copy()
         out._accumulate(other._packed(), other.compensation)
         return out
 
     def copy(self) -> SufficientStats:
         """An independent copy."""
-        return SufficientStats(self.G, self.b, self.yy, self.n, self.sy, self.compensation, self.q)
+        return SufficientStats(
+            self.G,
+            self.b,
+            self.yy,
+            self.n,
+            self.sy,
+            self.compensation,
+            self.q,
+            self.thresholds,
+            self.below,
+        )
 
     def scaled(self, weight: float) -> SufficientStats:
         """The statistics as if every example had been learned with `weight` times its
@@ -134,6 +165,8 @@ class SufficientStats:
             self.sy * w,
             self.compensation * w,
             self.q * w,
+            self.thresholds,
+            self.below * w,
         )
 
     def shifted(self, y0: float, ones: ArrayLike) -> SufficientStats:
@@ -141,13 +174,10 @@ class SufficientStats:
         is folded into the values), for features of which those at indices `ones` sum to 1
         in every example (a constant; or every mixture component's constant, one of which is
         1), so that Σ w x = Σ_{j∈ones} G[:, j] and the shift is exact:
-        b − y0·Σwx, q − 2·y0·b + y0²·Σwx, yy − 2·y0·sy + y0²·n, sy − y0·n."""
+        b − y0·Σwx, q − 2·y0·b + y0²·Σwx, yy − 2·y0·sy + y0²·n, sy − y0·n. `below` stays
+        that of the original labels at the original thresholds."""
         y0 = float(y0)
-        k = self.k
-        full = self._packed() + self.compensation
-        G = full[: k * k].reshape(k, k)
-        b, q = full[k * k : k * k + k], full[k * k + k : k * k + 2 * k]
-        yy, n, sy = full[k * k + 2 * k :]
+        G, b, q, below, (yy, n, sy) = self._unpack(self._packed() + self.compensation)
         sx = G[:, np.asarray(ones, np.int64)].sum(axis=1)
         return SufficientStats(
             G,
@@ -156,6 +186,8 @@ class SufficientStats:
             n,
             sy - y0 * n,
             q=q - 2 * y0 * b + y0 * y0 * sx,
+            thresholds=self.thresholds,
+            below=below,
         )
 
     def to_arrays(self) -> dict[str, Array]:
@@ -164,6 +196,8 @@ class SufficientStats:
             "G": self.G.copy(),
             "b": self.b.copy(),
             "q": self.q.copy(),
+            "thresholds": self.thresholds.copy(),
+            "below": self.below.copy(),
             "yy": np.float64(self.yy),
             "n": np.float64(self.n),
             "sy": np.float64(self.sy),
@@ -173,7 +207,8 @@ class SufficientStats:
     @classmethod
     def from_arrays(cls, arrays: dict[str, ArrayLike]) -> Self:
         """Inverse of `to_arrays`; extra keys are ignored. Arrays saved before q existed
-        (no "q", a compensation without q's part) load with q = NaN: unknown."""
+        (no "q", a compensation without q's part) load with q = NaN: unknown; arrays saved
+        before the indicators (no "below") load with none (T = 0)."""
         G, b = np.asarray(arrays["G"], np.float64), np.asarray(arrays["b"], np.float64)
         k = b.shape[0]
         comp = np.asarray(arrays["compensation"], np.float64)
@@ -182,10 +217,20 @@ class SufficientStats:
             q = np.full(k, np.nan)
             if comp.shape == (k * k + k + 3,):
                 comp = np.concatenate([comp[: k * k + k], np.zeros(k), comp[k * k + k :]])
-        return cls(G, b, float(arrays["yy"]), float(arrays["n"]), float(arrays["sy"]), comp, q)
+        return cls(
+            G,
+            b,
+            float(arrays["yy"]),
+            float(arrays["n"]),
+            float(arrays["sy"]),
+            comp,
+            q,
+            arrays.get("thresholds"),
+            arrays.get("below"),
+        )
 
     def _batch_terms(self, X: ArrayLike, y: ArrayLike, w: ArrayLike | None) -> Array:
-        """Packed (G, b, q, yy, n, sy) terms of one batch, float64."""
+        """Packed (G, b, q, below, yy, n, sy) terms of one batch, float64."""
         X = np.asarray(X, dtype=np.float64)
         y = np.asarray(y, dtype=np.float64)
         if X.ndim == 1:
@@ -193,6 +238,7 @@ class SufficientStats:
         m = X.shape[0]
         if X.ndim != 2 or X.shape[1] != self.k or y.shape != (m,):
             raise ValueError(f"need X (m, {self.k}) and y (m,), got X {X.shape} and y {y.shape}")
+        below = (y[:, None] <= self.thresholds[None, :]).astype(np.float64)
         if w is None:
             gram = X.T @ X
             wy = y
@@ -204,18 +250,30 @@ class SufficientStats:
             xs = X * np.sqrt(w)[:, None]
             gram = xs.T @ xs
             wy = w * y
+            below *= w[:, None]
             n = float(w.sum())
         # BLAS may not return an exactly symmetric product; Cholesky reads one triangle only.
         gram = 0.5 * (gram + gram.T)
         wyy = wy * y
-        terms = np.concatenate([gram.ravel(), X.T @ wy, X.T @ wyy, [wy @ y, n, wy.sum()]])
+        terms = np.concatenate(
+            [gram.ravel(), X.T @ wy, X.T @ wyy, (X.T @ below).ravel(), [wy @ y, n, wy.sum()]]
+        )
         # Any NaN or inf in X or y reaches diag(G) or yy, so checking the k² terms suffices.
         if not np.isfinite(terms).all():
             raise ValueError("features and labels must be finite (and their squares < 1e308)")
         return terms
 
     def _packed(self) -> Array:
-        return np.concatenate([self.G.ravel(), self.b, self.q, [self.yy, self.n, self.sy]])
+        return np.concatenate(
+            [self.G.ravel(), self.b, self.q, self.below.ravel(), [self.yy, self.n, self.sy]]
+        )
+
+    def _unpack(self, packed: Array) -> tuple[Array, Array, Array, Array, Array]:
+        """G, b, q, below and (yy, n, sy) of a packed vector (views)."""
+        k, t = self.k, self.thresholds.size
+        ends = np.cumsum([k * k, k, k, k * t])
+        G, b, q, below, rest = np.split(packed, ends)
+        return G.reshape(k, k), b, q, below.reshape(k, t), rest
 
     def _accumulate(self, terms: Array, terms_low: Array | None = None) -> None:
         """Add a packed double-double (terms + terms_low) to the accumulator."""
@@ -224,11 +282,8 @@ class SufficientStats:
         if terms_low is not None:
             err = err + terms_low
         hi, lo = _two_sum(hi, err)
-        k = self.k
-        self.G = hi[: k * k].reshape(k, k)
-        self.b = hi[k * k : k * k + k]
-        self.q = hi[k * k + k : k * k + 2 * k]
-        self.yy, self.n, self.sy = (float(v) for v in hi[k * k + 2 * k :])
+        self.G, self.b, self.q, self.below, rest = self._unpack(hi)
+        self.yy, self.n, self.sy = (float(v) for v in rest)
         self.compensation = lo
         self.version += 1
 
@@ -239,11 +294,25 @@ class Posterior:
 
     row_noise (k,), optional: a row's model noise variance is σ_l² + xᵀ·row_noise (a
     `GroupNoise` puts each group's σ_l,g² at its indicator feature); None adds nothing.
+    cdf (k, T) and cdf_grid (T + 2,), optional: the posterior means of the regressions of
+    1[y ≤ t] at the interior points t of cdf_grid, whose ends are the label range; with
+    them the point prediction μ is the median of that distribution
+    (`mollsvc.learning.median`) instead of xᵀβ̂. σ_p stays the Gaussian model's.
     """
 
     mean: Array
     chol: Array
     row_noise: Array | None = None
+    cdf: Array | None = None
+    cdf_grid: Array | None = None
+
+    def __post_init__(self) -> None:
+        if (self.cdf is None) != (self.cdf_grid is None):
+            raise ValueError("a posterior's cdf and cdf_grid come together")
+        if self.cdf is not None:
+            k, t = self.mean.shape[0], np.shape(self.cdf)[-1]
+            if np.shape(self.cdf) != (k, t) or np.shape(self.cdf_grid) != (t + 2,):
+                raise ValueError(f"need cdf ({k}, T) and cdf_grid (T + 2,)")
 
     def covariance(self) -> Array:
         """V = Λ⁻¹ (k, k)."""
@@ -254,13 +323,21 @@ class Posterior:
     @cached_property
     def _weights(self) -> Array:
         """W = [L⁻ᵀ | β̂] (k, k+1): a row block X @ W holds (L⁻¹x)ᵀ in its first k columns and
-        μ in the next; with `row_noise`, a last column gives the row's own noise variance.
-        Computed once per posterior."""
+        xᵀβ̂ in the next; with `row_noise`, a column gives the row's own noise variance; with
+        `cdf`, its T columns follow. Computed once per posterior."""
         linv = scipy.linalg.solve_triangular(self.chol, np.eye(self.mean.shape[0]), lower=True)
         cols = [linv.T, self.mean[:, None]]
         if self.row_noise is not None:
             cols.append(self.row_noise[:, None])
+        if self.cdf is not None:
+            cols.append(self.cdf)
         return np.concatenate(cols, axis=1)
+
+    def _point(self, r: NDArray, k: int) -> NDArray:
+        """μ of a block of rows of X @ W (`_weights`): xᵀβ̂, or the median of the cdf."""
+        if self.cdf is None:
+            return r[:, k]
+        return median_from_cdf(r[:, -self.cdf.shape[1] :], self.cdf_grid)
 
     def predict(
         self,
@@ -269,7 +346,8 @@ class Posterior:
         return_std: bool = True,
         chunk_rows: int = DEFAULT_CHUNK_ROWS,
     ) -> NDArray[np.floating] | tuple[NDArray[np.floating], NDArray[np.floating]]:
-        """Predictive mean μ = xᵀβ̂ and σ_p = sqrt(σ_l² + xᵀ·row_noise + xᵀVx) of ln cost.
+        """Predictive mean μ = xᵀβ̂ (with `cdf`: the median) and
+        σ_p = sqrt(σ_l² + xᵀ·row_noise + xᵀVx) of ln cost.
 
         X (..., k), e.g. (N, k) or a (rows, cols, k) feature raster, float32 or float64;
         computed in that dtype (float32 carries ~1e-6 relative error), other dtypes as float64.
@@ -286,7 +364,7 @@ class Posterior:
         lead = X.shape[:-1]
         flat = X.reshape(-1, k)
         dtype = X.dtype
-        if not return_std:
+        if not return_std and self.cdf is None:
             return (flat @ self.mean.astype(dtype)).reshape(lead)
         W = self._weights.astype(dtype)
         var_l = dtype.type(float(sigma_l) ** 2)
@@ -299,13 +377,17 @@ class Posterior:
             stop = min(start + chunk_rows, N)
             r = block[: stop - start]
             np.matmul(flat[start:stop], W, out=r)
-            mean[start:stop] = r[:, k]
+            mean[start:stop] = self._point(r, k)
+            if not return_std:
+                continue
             z = r[:, :k]
             var = np.einsum("ij,ij->i", z, z)
             var += var_l
             if self.row_noise is not None:
                 var += np.maximum(r[:, k + 1], 0)
             np.sqrt(var, out=std[start:stop])
+        if not return_std:
+            return mean.reshape(lead)
         return mean.reshape(lead), std.reshape(lead)
 
     def predict_stored(
@@ -335,16 +417,31 @@ class Posterior:
         flat = stored.reshape(k, -1)
         scale = np.asarray(scale, np.float64).reshape(k)
         offset = np.asarray(offset, np.float64).reshape(k)
-        W = self._weights if return_std else self.mean[:, None]
+        W = self._weights[:, : k + 1] if return_std else self.mean[:, None]
         Wt = np.ascontiguousarray((W * scale[:, None]).T, np.float32)
         bias = (offset @ W).astype(np.float32)[:, None]
         N = flat.shape[1]
         mean = np.empty(N, np.float32)
         std = np.empty(N if return_std else 0, np.float32)
         predict_stored_cells(flat, Wt, bias.reshape(-1), float(sigma_l) ** 2, mean, std)
+        if self.cdf is not None:
+            mean = self._stored_median(flat, scale, offset)
         if not return_std:
             return mean.reshape(lead)
         return mean.reshape(lead), std.reshape(lead)
+
+    def _stored_median(
+        self, flat: NDArray, scale: Array, offset: Array, chunk_rows: int = DEFAULT_CHUNK_ROWS
+    ) -> NDArray[np.float32]:
+        """The median (n,) float32 of band-major stored features `flat` (k, n), decoded by
+        `scale` and `offset` folded into the cdf's weights."""
+        W = (self.cdf * scale[:, None]).astype(np.float32)
+        bias = (offset @ self.cdf).astype(np.float32)
+        out = np.empty(flat.shape[1], np.float32)
+        for start in range(0, flat.shape[1], chunk_rows):
+            block = flat[:, start : start + chunk_rows].T.astype(np.float32) @ W
+            out[start : start + chunk_rows] = median_from_cdf(block + bias, self.cdf_grid)
+        return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -480,6 +577,15 @@ class BayesianLinearModel:
     weights' being 0; so every cell's prior prediction is y0, and the model is the
     zero-mean one on labels y − y0 (`data`). 0: the prior N(0, diag(α)⁻¹) as first proposed,
     whose untrained map predicts ln cost 0 (below the cost range) everywhere.
+    point: what `predict` serves as μ — "mean" (xᵀβ̂, as first proposed) or "median": the
+    median of the label distribution given by the regressions of 1[y ≤ t] at the
+    statistics' thresholds, with the same prior precision, noise and Gram matrix (one more
+    right-hand side each; their prior is the step 1[y0 ≤ t] on the constant weights, so an
+    untrained map serves y0 as the mean does), within `label_range` (lo, hi) — the range
+    every label lies in, beyond the first and last thresholds. Where labels sit at a few
+    levels (a roof, a canopy) the mean falls between them and the median picks one.
+    Statistics without thresholds (saved before they existed) serve the mean
+    (`serves_median`).
     """
 
     def __init__(
@@ -494,7 +600,15 @@ class BayesianLinearModel:
         example_weight: float = 1.0,
         prior_mean: float = 0.0,
         constant_weights: ArrayLike | None = None,
+        point: str = "mean",
+        label_range: tuple[float, float] | None = None,
     ):
+        if point not in POINT_ESTIMATES:
+            raise ValueError(f"point must be one of {POINT_ESTIMATES}, got {point!r}")
+        self.point = point
+        self.label_range = None if label_range is None else tuple(map(float, label_range))
+        if point == "median" and self.label_range is None:
+            raise ValueError("a median needs the label_range every label lies in")
         if not (math.isfinite(example_weight) and 0 < example_weight <= 1):
             raise ValueError(f"example_weight must be in (0, 1], got {example_weight}")
         self.example_weight = float(example_weight)
@@ -520,6 +634,13 @@ class BayesianLinearModel:
                 f"group noise covers {group_noise.members.size} weights, model {n_features}"
             )
         self.group_noise = group_noise
+        thr = self.stats.thresholds
+        if (
+            self.label_range is not None
+            and thr.size
+            and not (self.label_range[0] < thr[0] and thr[-1] < self.label_range[1])
+        ):
+            raise ValueError(f"label_range {self.label_range} must enclose the thresholds")
         if not (sigma_l >= 0 and sigma_g >= 0 and self.noise_var > 0):
             raise ValueError(f"need sigma_l, sigma_g >= 0, not both 0; got {sigma_l}, {sigma_g}")
         self.prior_precision()  # validates alpha
@@ -532,6 +653,11 @@ class BayesianLinearModel:
     def prior_mean(self) -> float:
         """y0, the prior prediction of every cell (ln cost); fixed for the model's life."""
         return self._prior_mean
+
+    @property
+    def serves_median(self) -> bool:
+        """Whether `predict` serves the median: asked for, and the statistics have thresholds."""
+        return self.point == "median" and self.stats.thresholds.size > 0
 
     @property
     def constant_weights(self) -> NDArray[np.int64]:
@@ -605,6 +731,7 @@ class BayesianLinearModel:
             s2,
             self.sigma_l,
             self.group_noise,
+            self.serves_median,
         )
         cached = self._cache
         if cached is not None and cached[0][0] is key[0] and cached[0][1:] == key[1:]:
@@ -624,9 +751,24 @@ class BayesianLinearModel:
                 "that had not been learned?"
             ) from exc
         mean = scipy.linalg.cho_solve((chol, True), data.b / s2w)
-        post = Posterior(self.prior_mean_vector() + mean, chol, row_noise)
+        cdf, grid = self._cdf(chol, s2w) if self.serves_median else (None, None)
+        post = Posterior(self.prior_mean_vector() + mean, chol, row_noise, cdf, grid)
         self._cache = (key, post)
         return post
+
+    def _cdf(self, chol: Array, s2w: Array) -> tuple[Array, Array]:
+        """Posterior means (k, T) of the regressions of 1[y ≤ t], sharing Λ = L Lᵀ: with the
+        prior mean m_t (the prior step c_t = 1[y0 ≤ t] on the constant weights),
+        m_t + Λ⁻¹ (below_t − G m_t) / s²; and the grid (lo, thresholds…, hi)."""
+        data, ones = self.data, self._constant_weights
+        thr = self.stats.thresholds
+        step = (self._prior_mean <= thr).astype(np.float64)
+        sx = data.G[:, ones].sum(axis=1)
+        rhs = data.below - sx[:, None] * step[None, :]
+        cdf = scipy.linalg.cho_solve((chol, True), rhs / s2w[:, None])
+        cdf[ones, :] += step[None, :]
+        lo, hi = self.label_range
+        return cdf, np.concatenate([[lo], thr, [hi]])
 
     def group_sigma_l(self) -> Array | None:
         """σ_l of each group (g,) as fitted to the statistics; None without group noise or
@@ -731,6 +873,8 @@ class BayesianLinearModel:
             "example_weight": np.float64(self.example_weight),
             "prior_mean": np.float64(self._prior_mean),
             "constant_weights": self._constant_weights.astype(np.float64),
+            "point": np.float64(POINT_ESTIMATES.index(self.point)),
+            "label_range": np.array(self.label_range or [], np.float64),
             **self.stats.to_arrays(),
         }
 
@@ -739,6 +883,7 @@ class BayesianLinearModel:
         """Inverse of `to_arrays`."""
         stats = SufficientStats.from_arrays(arrays)
         alpha = np.asarray(arrays["alpha"], dtype=np.float64)
+        label_range = np.asarray(arrays.get("label_range", []), np.float64)
         return cls(
             stats.k,
             alpha=float(alpha) if alpha.ndim == 0 else alpha,
@@ -748,6 +893,8 @@ class BayesianLinearModel:
             example_weight=float(arrays.get("example_weight", 1.0)),
             prior_mean=float(arrays.get("prior_mean", 0.0)),
             constant_weights=np.asarray(arrays.get("constant_weights", []), np.int64),
+            point=POINT_ESTIMATES[int(arrays.get("point", 0))],
+            label_range=tuple(label_range) if label_range.size else None,
         )
 
 
