@@ -19,7 +19,7 @@ import numpy as np
 
 from mollsvc.alignment import MODELS
 from mollsvc.features import FeatureParams
-from mollsvc.learning import FeatureMap
+from mollsvc.learning import POINT_ESTIMATES, FeatureMap
 from mollsvc.plots import png_figure
 from mollsvc.service.missions import Hyperparameters, MissionService, shift_cells
 from mollsvc.service.patches import MAX_PATCH_RADIUS_M, widest_radius_m
@@ -185,6 +185,10 @@ cells closer than this are taken as one example's worth (README: measured on thr
 EXPERIMENT_PRIOR_COST = DriveParams().default_cost
 """The experiments' and the demo's prior cost for MOLL's learner: before any example its map
 predicts what the planner assumes where nothing is known (not the cheapest cost)."""
+
+EXPERIMENT_POINT_ESTIMATE = "median"
+"""The experiments' and the demo's point estimate for MOLL's learner: the median of the
+label distribution its threshold regressions give (README: measured on the LiDAR town)."""
 
 EXPERIMENT_DRIVE = DriveParams(push_every_s=DriveParams().prior_every_s)
 """In-process experiments send the samples gathered between two prior pulls as one batch
@@ -643,7 +647,8 @@ def experiment_hyperparameters(
     prior_n = getattr(args, "noise_prior_n", None)
     correlation = getattr(args, "correlation_m", None)
     prior_cost = getattr(args, "prior_cost", None)
-    given = (confidence, prior_sigma, prior_n, correlation, prior_cost)
+    point = getattr(args, "point_estimate", None)
+    given = (confidence, prior_sigma, prior_n, correlation, prior_cost, point)
     if not (learner or shared) and all(v is None for v in given):
         return None
     defaults = Hyperparameters()
@@ -660,6 +665,8 @@ def experiment_hyperparameters(
         else correlation,
         # …and with a prior mean of 0; --prior-cost 0 asks for that too
         prior_cost=defaults.prior_cost if not prior_cost or learner == "seed" else prior_cost,
+        # …serving the posterior mean
+        point_estimate=defaults.point_estimate if point is None or learner == "seed" else point,
     )
 
 
@@ -682,6 +689,7 @@ def _noise_report(args: argparse.Namespace) -> dict:
         "confidence_sigma",
         "correlation_m",
         "prior_cost",
+        "point_estimate",
     )
     return {k: getattr(hyper, k) for k in keys}
 
@@ -721,8 +729,8 @@ def _learner_option(p: argparse.ArgumentParser) -> None:
 
 
 def moll_learning_options(p: argparse.ArgumentParser) -> None:
-    """--correlation-m and --prior-cost, MOLL's learner's (not the seed's) settings that
-    differ from the service's defaults in the experiments and the demo."""
+    """--correlation-m, --prior-cost and --point-estimate, MOLL's learner's (not the seed's)
+    settings that differ from the service's defaults in the experiments and the demo."""
     p.add_argument(
         "--correlation-m",
         type=float,
@@ -737,6 +745,13 @@ def moll_learning_options(p: argparse.ArgumentParser) -> None:
         help="MOLL's learner (not the seed's): the cost its map predicts before any example "
         f"(default {EXPERIMENT_PRIOR_COST:g}, the planner's cost for unknown cells; 0: a prior "
         "mean of 0, as first proposed)",
+    )
+    p.add_argument(
+        "--point-estimate",
+        choices=POINT_ESTIMATES,
+        default=EXPERIMENT_POINT_ESTIMATE,
+        help="MOLL's learner (not the seed's): the cost its map serves — the median of the "
+        f"distribution it learns or the posterior mean (default {EXPERIMENT_POINT_ESTIMATE})",
     )
 
 

@@ -15,7 +15,7 @@ from rasterio.windows import Window
 from tqdm import tqdm
 
 from mollsvc.errors import InvalidSamples
-from mollsvc.learning import LEARNERS
+from mollsvc.learning import LEARNERS, POINT_ESTIMATES
 from mollsvc.service.missions import Hyperparameters, MissionService, SampleBatch
 from mollsvc.service.predictions import write_prediction_tif
 from tiles.grid import transform_xy
@@ -46,6 +46,7 @@ def _cmd_create(args: argparse.Namespace) -> int:
         if args.correlation_m is not None
         else defaults.correlation_m,
         prior_cost=args.prior_cost,
+        point_estimate=args.point_estimate,
     )
     record = _service(args).create_mission(args.scene, hyper, args.feature_set)
     print(json.dumps({"id": record.id}) if args.json else record.id)
@@ -226,6 +227,13 @@ def add_mission_commands(
         type=float,
         help="the cost the model predicts before any example (default: a prior mean of 0, "
         "as first proposed)",
+    )
+    p.add_argument(
+        "--point-estimate",
+        choices=POINT_ESTIMATES,
+        default=Hyperparameters().point_estimate,
+        help="the cost a prediction serves: the posterior mean of ln cost (default, as first "
+        "proposed) or the median of the distribution the model learns",
     )
     p.set_defaults(func=_cmd_create)
     p = sub.add_parser("info", parents=[common], help="model version, examples, evidence")

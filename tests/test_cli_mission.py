@@ -30,6 +30,7 @@ from pyproj import Transformer
 from rasterio.windows import Window
 
 from mollsvc.cli import main
+from mollsvc.costs import LOG_COST_THRESHOLDS
 from mollsvc.service.missions import MissionService
 
 HYPER_ARGS = {
@@ -140,6 +141,7 @@ def test_create_prints_an_id_and_info_reports_the_mission(capsys, data):
         "noise_prior_sigma_l": None,
         "correlation_m": 0.0,
         "prior_cost": None,
+        "point_estimate": "mean",
     }
     assert summary["component_sigma_l"] is None  # the seed learner has the one sigma_l
     assert (summary["model_version"], summary["examples"], summary["batches"]) == (0, 0, 0)
@@ -423,11 +425,13 @@ def test_two_different_logs_with_the_same_file_name_are_both_learned(capsys, dat
 def test_an_experts_mission_reports_its_noise_per_mixture_component(capsys, data, tmp_path):
     """`mission create --learner experts` fits a σ_l per component; `info` shows them, the
     same as the service's own model of the mission; with --correlation-m 4 cells, its
-    examples count as 1/16 of independent ones; --prior-cost reaches the mission."""
+    examples count as 1/16 of independent ones; --prior-cost and --point-estimate reach
+    the mission."""
     data_dir, _, grid, _ = data
     code, out, err = run(
         capsys, "mission", "create", "--scene", "cli-dubai", "--learner", "experts",
         "--correlation-m", str(4 * grid.res), "--prior-cost", "48", "--data-dir", data_dir,
+        "--point-estimate", "median",
     )  # fmt: skip
     assert code == 0, err
     mission_id = out.strip()
@@ -436,7 +440,10 @@ def test_an_experts_mission_reports_its_noise_per_mixture_component(capsys, data
     assert summary["hyperparameters"]["learner"] == "experts"
     assert summary["hyperparameters"]["prior_cost"] == 48.0
     service = MissionService.open(data_dir)
-    expected = service.model(service.mission(mission_id)).group_sigma_l()
+    model = service.model(service.mission(mission_id))
+    assert model.serves_median
+    np.testing.assert_array_equal(model.stats.thresholds, LOG_COST_THRESHOLDS)
+    expected = model.group_sigma_l()
     np.testing.assert_allclose(summary["component_sigma_l"], expected)
     code, out, _ = run(capsys, "mission", "info", mission_id, "--data-dir", data_dir)
     assert code == 0 and "σ_l per mixture component" in out

@@ -25,14 +25,17 @@ from missions_helpers import (
     feature_raster,
     ingest_dubai,
     random_log,
+    reference_cdf,
     reference_examples,
     reference_from_ledger,
     window_features,
 )
 from rasterio.windows import Window
 
+from mollsvc.costs import LOG_COST_THRESHOLDS
 from mollsvc.errors import IncompatibleFeatureSet, InvalidParameters
 from mollsvc.features import FeatureParams
+from mollsvc.features.featureset import CONSTANT_BAND
 from mollsvc.learning import BayesianLinearModel, SufficientStats
 from mollsvc.service.missions import Hyperparameters, MissionService
 from mollsvc.service.predictions import write_prediction_tif
@@ -163,6 +166,58 @@ def test_prediction_geotiff_has_cost_sigma_confidence_on_the_window_grid(setup, 
     assert set(np.unique(confidence[valid]).tolist()) <= {0.0, 1.0}
     mu, _ = reference_prediction(record.stats, service.hyper(record), X)
     np.testing.assert_allclose(cost[valid], expected_cost(mu[valid]), rtol=MU_ATOL)
+
+
+# --- the median -------------------------------------------------------------------------
+
+
+def test_a_median_mission_serves_the_median_of_its_threshold_regressions(mission_scene, store_url):
+    """Reference: the ledger's examples, their features read with rasterio, the indicator
+    regressions 1[y ≤ t] at the cost module's thresholds solved with the dense V, and the
+    median found by a search on the fine grid. σ_p is the mean model's; a snapshot and a
+    fresh service (which verifies the statistics against a rebuild) serve the same."""
+    data_dir, scene = mission_scene
+    service = MissionService(SceneStore(data_dir), MissionStore(store_url))
+    features = feature_raster(scene, scene.manifest["default_feature_set"])
+    grid = Grid.of(scene)
+    k = features.shape[-1]
+    hyper = Hyperparameters(**{**hyper_for(k).to_dict(), "point_estimate": "median"})
+    mission = service.create_mission(scene.name, hyper).id
+    log = random_log(grid, 300, seed=52, rows=(20, 300), cols=(30, 400), max_range=8.0)
+    log.cost = labels_from_features(features, log, grid, 52)
+    service.ingest(mission, log.batch("median"))
+    record = service.missions.get(mission)
+    rows = service.missions.all_rows(mission)
+    r, c = np.divmod(rows.cells, grid.width)
+    X = features[r, c]
+    ok = np.isfinite(X).all(axis=1)
+    below = X[ok].T @ (rows.y[ok, None] <= LOG_COST_THRESHOLDS[None, :])
+    np.testing.assert_allclose(record.stats.below, below, rtol=DECODE_RTOL, atol=1e-4)
+    s2 = hyper.sigma_l**2 + hyper.sigma_g**2
+    _, V = dense_posterior(record.stats, hyper.alpha, s2)
+    # prior: a mean of 0 is below every threshold, so each regression's prior is 1 on the
+    # constant band and 0 elsewhere
+    names = service.feature_names(record)
+    m = np.zeros((k, 1))
+    m[names.index(CONSTANT_BAND)] = 1.0
+    cdf = m + V @ (below - record.stats.G @ m) / s2
+    window = Window(150, 100, 90, 70)
+    W = window_features(features, window)
+    valid = np.isfinite(W).all(axis=-1)
+    grid_points = np.concatenate([[math.log(16)], LOG_COST_THRESHOLDS, [math.log(65535)]])
+    pred = service.predict(mission, window)
+    # the median is discontinuous where F stays near ½ over several thresholds, so the
+    # float32 service is held to serving where the float64 reference F crosses ½
+    F = reference_cdf(W[valid] @ cdf, grid_points, pred.mu[valid].astype(np.float64))
+    np.testing.assert_allclose(F, 0.5, atol=1e-4)
+    _, sigma = reference_prediction(record.stats, hyper, W)
+    np.testing.assert_allclose(pred.sigma[valid], sigma[valid], rtol=1e-5, atol=1e-5)
+    snap = service.predict_snapshot(service.snapshot(mission), scene.name, window)
+    np.testing.assert_array_equal(snap.mu, pred.mu)
+    fresh = MissionService(SceneStore(data_dir), MissionStore(store_url))
+    np.testing.assert_allclose(fresh.predict(mission, window).mu, pred.mu, atol=1e-6)
+    with pytest.raises(InvalidParameters, match="point_estimate one of mean, median"):
+        Hyperparameters(point_estimate="mode")
 
 
 # --- snapshots ---------------------------------------------------------------------------

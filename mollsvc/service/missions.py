@@ -20,12 +20,22 @@ from pathlib import Path
 import numpy as np
 from rasterio.windows import Window
 
-from mollsvc.costs import COST_MAX, COST_MIN, from_log_cost, to_log_cost, valid_cost_mask
+from mollsvc.costs import (
+    COST_MAX,
+    COST_MIN,
+    LOG_COST_MAX,
+    LOG_COST_MIN,
+    LOG_COST_THRESHOLDS,
+    from_log_cost,
+    to_log_cost,
+    valid_cost_mask,
+)
 from mollsvc.errors import IncompatibleFeatureSet, InvalidParameters, InvalidSamples
 from mollsvc.features import FeatureSet
 from mollsvc.features.featureset import CONSTANT_BAND
 from mollsvc.learning import (
     LEARNERS,
+    POINT_ESTIMATES,
     ARDResult,
     BayesianLinearModel,
     FeatureMap,
@@ -86,7 +96,13 @@ class Hyperparameters:
     ln(prior_cost) (`mollsvc.learning.FeatureMap.constant_weights`; needs the constant band),
     so an untrained map reads this cost rather than the cheapest; None (the default, as
     first proposed): a prior mean of 0, which predicts ln cost 0 (clipped to the cheapest
-    cost) until examples say otherwise.
+    cost) until examples say otherwise;
+    point_estimate: the cost a prediction serves — "mean" (the posterior mean of ln cost, as
+    first proposed) or "median": the median of the distribution given by regressions of
+    1[ln cost ≤ t] at `mollsvc.costs.LOG_COST_THRESHOLDS` sharing the model's Gram matrix
+    (`mollsvc.learning.BayesianLinearModel(point=…)`); where costs sit at a few levels (a
+    roof, a canopy) the mean falls between them and the median picks one. σ_p (and so
+    the confidence) is the same for both.
     """
 
     alpha: float | list[float] = 0.1
@@ -102,6 +118,7 @@ class Hyperparameters:
     noise_prior_sigma_l: float | None = None
     correlation_m: float = 0.0
     prior_cost: float | None = None
+    point_estimate: str = "mean"
 
     def __post_init__(self) -> None:
         alphas = np.atleast_1d(np.asarray(self.alpha, np.float64))
@@ -118,6 +135,7 @@ class Hyperparameters:
             or 0 <= self.noise_prior_sigma_l <= MAX_SIGMA,
             "correlation_m": math.isfinite(self.correlation_m) and self.correlation_m >= 0,
             "prior_cost": self.prior_cost is None or COST_MIN <= self.prior_cost <= COST_MAX,
+            "point_estimate": self.point_estimate in POINT_ESTIMATES,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
@@ -126,7 +144,8 @@ class Hyperparameters:
                 f"[0, {MAX_SIGMA:g}] (not both 0), max_range_m, range_bucket_m and "
                 f"confidence_sigma > 0, learner one of {', '.join(LEARNERS)}, "
                 f"noise_prior_n finite and >= 0, noise_prior_sigma_l in [0, {MAX_SIGMA:g}], "
-                f"correlation_m finite and >= 0, prior_cost in [{COST_MIN:g}, {COST_MAX:g}]"
+                f"correlation_m finite and >= 0, prior_cost in [{COST_MIN:g}, {COST_MAX:g}], "
+                f"point_estimate one of {', '.join(POINT_ESTIMATES)}"
             )
         if self.sigma_l == 0 and self.sigma_g == 0:
             raise InvalidParameters("sigma_l and sigma_g cannot both be 0")
@@ -297,7 +316,9 @@ class MissionService:
             scene=scene,
             featureset_id=fs_id,
             params=hyper.to_dict(),
-            stats=SufficientStats.zeros(k),
+            stats=SufficientStats.zeros(
+                k, LOG_COST_THRESHOLDS if hyper.point_estimate == "median" else None
+            ),
         )
         self.missions.create(record)
         self._verified.add(record.id)
@@ -385,7 +406,7 @@ class MissionService:
         """Statistics recomputed from ledger rows (all of the mission's, in cell order)
         under the mission's offset (or `offset`); cells with no features there are left
         out (their rows stay in the ledger)."""
-        stats = SufficientStats.zeros(record.stats.k)
+        stats = SufficientStats.zeros(record.stats.k, record.stats.thresholds)
         if len(rows):
             scene = self.scenes.open(record.scene)
             X, valid = self.cell_features(
@@ -605,6 +626,8 @@ class MissionService:
             ),
             prior_mean=0.0 if hyper.prior_cost is None else float(to_log_cost(hyper.prior_cost)),
             constant_weights=fmap.constant_weights(),
+            point=hyper.point_estimate,
+            label_range=(LOG_COST_MIN, LOG_COST_MAX),
         )
         model.posterior()
         with self._lock:
@@ -754,6 +777,7 @@ class MissionService:
                 "bands": fmap.bands,
                 "learner": np.int64(LEARNERS.index(fmap.learner)),
                 **({} if post.row_noise is None else {"row_noise": post.row_noise}),
+                **({} if post.cdf is None else {"cdf": post.cdf, "cdf_grid": post.cdf_grid}),
             },
         )
         return snapshot_id
@@ -767,7 +791,13 @@ class MissionService:
                 f"snapshot {snapshot_id} uses feature set {meta['featureset_id']}; scene "
                 f"{scene_name!r} has {', '.join(self._scene_featuresets(scene)) or 'none'}"
             )
-        posterior = Posterior(arrays["mean"], arrays["chol"], arrays.get("row_noise"))
+        posterior = Posterior(
+            arrays["mean"],
+            arrays["chol"],
+            arrays.get("row_noise"),
+            arrays.get("cdf"),
+            arrays.get("cdf_grid"),
+        )
         model = FrozenModel(posterior, float(arrays["sigma_l"]))
         stack = self.featuresets.load(meta["featureset_id"]).names
         fmap = FeatureMap(
@@ -934,6 +964,8 @@ def _stats_close(a: SufficientStats, b: SufficientStats) -> bool:
         np.allclose(a.G, b.G, rtol=STATS_RTOL, atol=STATS_RTOL * scale)
         and np.allclose(a.b, b.b, rtol=STATS_RTOL, atol=STATS_RTOL * scale)
         and np.allclose(a.q, b.q, rtol=STATS_RTOL, atol=STATS_RTOL * scale)
+        and np.array_equal(a.thresholds, b.thresholds)
+        and np.allclose(a.below, b.below, rtol=STATS_RTOL, atol=STATS_RTOL * scale)
         and math.isclose(a.yy, b.yy, rel_tol=STATS_RTOL, abs_tol=STATS_RTOL * scale)
         and math.isclose(a.n, b.n, rel_tol=STATS_RTOL, abs_tol=STATS_RTOL)
     )
