@@ -264,15 +264,19 @@ def dense_posterior(stats, alpha, noise_var: float) -> tuple[np.ndarray, np.ndar
     return V @ stats.b / noise_var, V
 
 
+def _distribution(row: np.ndarray) -> np.ndarray:
+    """F at the grid points (T + 2,) of estimates row (T,): clipped to [0, 1], made
+    non-decreasing, 0 and 1 at the grid's ends."""
+    return np.maximum.accumulate(np.clip(np.concatenate([[0.0], row, [1.0]]), 0, 1))
+
+
 def reference_cdf(cdf: np.ndarray, grid: np.ndarray, values: np.ndarray) -> np.ndarray:
     """F (n,) at values (n,) of the piecewise-linear distribution functions given by
-    estimates cdf (n, T) at the interior points of grid (T + 2,): clipped to [0, 1], made
-    non-decreasing, 0 and 1 at the grid's ends; evaluated by np.interp."""
-    out = []
-    for row, v in zip(cdf, values, strict=True):
-        F = np.maximum.accumulate(np.clip(np.concatenate([[0.0], row, [1.0]]), 0, 1))
-        out.append(np.interp(v, grid, F))
-    return np.array(out)
+    estimates cdf (n, T) at the interior points of grid (T + 2,) (`_distribution`),
+    evaluated by np.interp."""
+    return np.array(
+        [np.interp(v, grid, _distribution(row)) for row, v in zip(cdf, values, strict=True)]
+    )
 
 
 def reference_median(cdf: np.ndarray, grid: np.ndarray, fine: int = 90001) -> np.ndarray:
@@ -280,10 +284,7 @@ def reference_median(cdf: np.ndarray, grid: np.ndarray, fine: int = 90001) -> np
     fine grid where F reaches ½ — a search, not the service's crossing formula."""
     values = np.linspace(grid[0], grid[-1], fine)
     return np.array(
-        [
-            values[np.argmax(reference_cdf(np.tile(row, (fine, 1)), grid, values) >= 0.5)]
-            for row in cdf
-        ]
+        [values[np.argmax(np.interp(values, grid, _distribution(row)) >= 0.5)] for row in cdf]
     )
 
 

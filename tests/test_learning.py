@@ -737,6 +737,32 @@ def test_an_example_weight_is_every_example_learned_with_that_weight():
         BayesianLinearModel(3, example_weight=0.0)
 
 
+def test_a_median_with_a_noise_per_component_is_one_indicator_regression_per_component():
+    """Experts with a σ_l per component: each component's cdf is the regression of its own
+    rows' indicators with its own noise s_g² = σ_l,g² + σ_g² (explicit inverses), the
+    median is that distribution's, and σ_p is the mean model's."""
+    stack, y, comp, fmap = _three_noisy_components(23)
+    groups = GroupNoise(*fmap.noise_groups())
+    kw = {"alpha": 0.4, "sigma_l": 0.7, "sigma_g": 0.2, "group_noise": groups}
+    median = median_model(fmap.dim, **kw).learn(fmap(stack), y)
+    mean = BayesianLinearModel(fmap.dim, **kw).learn(fmap(stack), y)
+    sig = median.group_sigma_l()
+    np.testing.assert_allclose(sig, mean.group_sigma_l())
+    U = (y[:, None] <= THRESHOLDS[None, :]).astype(float)
+    cdf = median.posterior().cdf
+    for g, idx in enumerate(groups.blocks):
+        rows = comp == g
+        X = fmap(stack[rows])[:, idx]
+        s2 = sig[g] ** 2 + 0.2**2
+        expected = np.linalg.inv(0.4 * np.eye(len(idx)) + X.T @ X / s2) @ X.T @ U[rows] / s2
+        np.testing.assert_allclose(cdf[idx], expected, atol=1e-10)
+    mu, sd = median.predict(fmap(stack))
+    np.testing.assert_allclose(
+        mu, reference_median(fmap(stack) @ cdf, median.posterior().cdf_grid), atol=2e-4
+    )
+    np.testing.assert_allclose(sd, mean.predict(fmap(stack))[1], rtol=1e-12)
+
+
 def test_a_prior_mean_on_the_constant_is_the_dense_posterior_and_evidence_with_that_mean():
     """prior_mean y0 on the constant: β ~ N(m, A⁻¹) with m = y0·e_const; the posterior is
     Λ⁻¹(A m + Xᵀy/s²) and the evidence log N(y | X m, s²I + X A⁻¹ Xᵀ), both by hand (an
