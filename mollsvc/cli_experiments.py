@@ -186,9 +186,11 @@ EXPERIMENT_PRIOR_COST = DriveParams().default_cost
 """The experiments' and the demo's prior cost for MOLL's learner: before any example its map
 predicts what the planner assumes where nothing is known (not the cheapest cost)."""
 
-EXPERIMENT_POINT_ESTIMATE = "median"
-"""The experiments' and the demo's point estimate for MOLL's learner: the median of the
-label distribution its threshold regressions give (README: measured on the LiDAR town)."""
+EXPERIMENT_POINT_ESTIMATE = "mean"
+"""The experiments' and the demo's point estimate for MOLL's learner. The median
+(`--point-estimate median`) makes the better map (lower log-scale MAE on every scene
+measured) but not the better planner input: the planner reads (μ, σ_p) as a Gaussian for
+its probability of an impassable cell and its expected weights (README: Table 1 with each)."""
 
 EXPERIMENT_DRIVE = DriveParams(push_every_s=DriveParams().prior_every_s)
 """In-process experiments send the samples gathered between two prior pulls as one batch

@@ -45,6 +45,7 @@ def test_table1_on_the_sample_scene(tmp_path, capsys):
     assert (report["noise_prior_n"], report["noise_prior_sigma_l"]) == (20.0, None)
     assert report["correlation_m"] == 2.0 and report["risk_z"] == 0.0
     assert report["prior_cost"] == 48.0 and report["patch_radius_m"] == 75.0
+    assert report["point_estimate"] == "mean"
     assert (report["far_radius_m"], report["far_resolution_m"], report["far_every_s"]) == (
         250.0,
         2.5,
@@ -57,14 +58,14 @@ def test_table1_on_the_sample_scene(tmp_path, capsys):
 
 def test_table1_drives_missions_with_the_noise_and_confidence_it_is_given(tmp_path, capsys):
     """--shared-noise, --confidence-sigma and the noise prior reach every MOLL mission;
-    --correlation-m and --prior-cost the experts one only (the seed learner stays as first
-    proposed)."""
+    --correlation-m, --prior-cost and --point-estimate the experts one only (the seed
+    learner stays as first proposed)."""
     data = tmp_path / "data"
     argv = ["experiment", "table1", "--data-dir", str(data), "--out", str(tmp_path / "out")]
     extra = ["--shared-noise", "--confidence-sigma", "1.5", "--min-distance", "80"]
     extra += ["--noise-prior-n", "500", "--noise-prior-sigma-l", "0.9", "--correlation-m", "3"]
     extra += ["--prior-cost", "100", "--far-radius", "300", "--far-resolution", "2"]
-    extra += ["--recheck-odds", "3"]
+    extra += ["--recheck-odds", "3", "--point-estimate", "median"]
     assert main([*argv, "--courses", "1", "--max-distance", "120", *extra]) == 0
     report = json.loads((tmp_path / "out" / "table1.json").read_text())
     assert (report["far_radius_m"], report["far_resolution_m"]) == (300.0, 2.0)
@@ -76,6 +77,11 @@ def test_table1_drives_missions_with_the_noise_and_confidence_it_is_given(tmp_pa
     assert all((p["noise_prior_n"], p["noise_prior_sigma_l"]) == (500, 0.9) for p in params)
     assert {p["learner"]: p["correlation_m"] for p in params} == {"experts": 3.0, "seed": 0.0}
     assert {p["learner"]: p["prior_cost"] for p in params} == {"experts": 100.0, "seed": None}
+    assert {p["learner"]: p["point_estimate"] for p in params} == {
+        "experts": "median",
+        "seed": "mean",
+    }
+    assert report["point_estimate"] == "median"
     # a bad value is refused before anything is driven (or the scene ingested)
     assert main([*argv, "--data-dir", str(tmp_path / "other"), "--noise-prior-n", "-1"]) == 2
     assert "noise_prior_n" in capsys.readouterr().err
