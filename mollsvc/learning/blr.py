@@ -238,7 +238,8 @@ class SufficientStats:
         m = X.shape[0]
         if X.ndim != 2 or X.shape[1] != self.k or y.shape != (m,):
             raise ValueError(f"need X (m, {self.k}) and y (m,), got X {X.shape} and y {y.shape}")
-        below = (y[:, None] <= self.thresholds[None, :]).astype(np.float64)
+        t = self.thresholds.size
+        below = (y[:, None] <= self.thresholds[None, :]).astype(np.float64) if t else None
         if w is None:
             gram = X.T @ X
             wy = y
@@ -250,14 +251,16 @@ class SufficientStats:
             xs = X * np.sqrt(w)[:, None]
             gram = xs.T @ xs
             wy = w * y
-            below *= w[:, None]
+            if t:
+                below *= w[:, None]
             n = float(w.sum())
         # BLAS may not return an exactly symmetric product; Cholesky reads one triangle only.
         gram = 0.5 * (gram + gram.T)
         wyy = wy * y
-        terms = np.concatenate(
-            [gram.ravel(), X.T @ wy, X.T @ wyy, (X.T @ below).ravel(), [wy @ y, n, wy.sum()]]
-        )
+        parts = [gram.ravel(), X.T @ wy, X.T @ wyy]
+        if t:
+            parts.append((X.T @ below).ravel())
+        terms = np.concatenate([*parts, [wy @ y, n, wy.sum()]])
         # Any NaN or inf in X or y reaches diag(G) or yy, so checking the k² terms suffices.
         if not np.isfinite(terms).all():
             raise ValueError("features and labels must be finite (and their squares < 1e308)")
@@ -271,9 +274,10 @@ class SufficientStats:
     def _unpack(self, packed: Array) -> tuple[Array, Array, Array, Array, Array]:
         """G, b, q, below and (yy, n, sy) of a packed vector (views)."""
         k, t = self.k, self.thresholds.size
-        ends = np.cumsum([k * k, k, k, k * t])
-        G, b, q, below, rest = np.split(packed, ends)
-        return G.reshape(k, k), b, q, below.reshape(k, t), rest
+        g, r = k * k + 2 * k, k * k + 2 * k + k * t
+        G = packed[: k * k].reshape(k, k)
+        below = packed[g:r].reshape(k, t)
+        return G, packed[k * k : k * k + k], packed[k * k + k : g], below, packed[r:]
 
     def _accumulate(self, terms: Array, terms_low: Array | None = None) -> None:
         """Add a packed double-double (terms + terms_low) to the accumulator."""
