@@ -421,6 +421,8 @@ class Posterior:
         flat = stored.reshape(k, -1)
         scale = np.asarray(scale, np.float64).reshape(k)
         offset = np.asarray(offset, np.float64).reshape(k)
+        if self.cdf is not None and not return_std:
+            return self._stored_median(flat, scale, offset).reshape(lead)
         W = self._weights[:, : k + 1] if return_std else self.mean[:, None]
         Wt = np.ascontiguousarray((W * scale[:, None]).T, np.float32)
         bias = (offset @ W).astype(np.float32)[:, None]
@@ -428,7 +430,7 @@ class Posterior:
         mean = np.empty(N, np.float32)
         std = np.empty(N if return_std else 0, np.float32)
         predict_stored_cells(flat, Wt, bias.reshape(-1), float(sigma_l) ** 2, mean, std)
-        if self.cdf is not None:
+        if self.cdf is not None:  # the kernel's σ_p, the cdf's median in place of xᵀβ̂
             mean = self._stored_median(flat, scale, offset)
         if not return_std:
             return mean.reshape(lead)

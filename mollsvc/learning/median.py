@@ -44,7 +44,6 @@ def _medians(cdf: np.ndarray, grid: np.ndarray, out: np.ndarray) -> None:
             continue
         lo = 0.0  # F at grid[j], running maximum of the clipped estimates
         j = 0
-        hi = 1.0
         while j < t:
             hi = min(max(float(cdf[i, j]), lo), 1.0)
             if hi >= 0.5:
