@@ -298,6 +298,34 @@ def test_a_prior_cap_bounds_what_a_prediction_weighs(setup):
     np.testing.assert_allclose(pmap.plan_cost()[:2, :2], expected, rtol=1e-6)
 
 
+def test_by_default_a_predicted_obstacle_never_weighs_less_than_trees_seen_passable(setup):
+    # a wall (seen) between start and goal with two gaps: trees read passable (10 000) on
+    # the straight line, and 6 cells aside a cell not seen yet that the prior is sure is a
+    # wall; the default planner crosses the trees, a cap below their cost tests the wall
+    _, _, world = setup
+    start, goal, trees, predicted = (50, 30), (50, 70), (50, 50), (56, 50)
+    plans = {}
+    for cap in (DriveParams().prior_cap, 1000.0):
+        pmap = PlanningMap(world.grid, 2, prior_cap=cap)
+        pmap.lethal_odds[:, 50] = pmap.lethal_clamp
+        pmap.seen[:, 50] = True
+        pmap.lethal_odds[trees], pmap.perceived[trees] = -pmap.lethal_miss, 10000.0
+        pmap.lethal_odds[predicted], pmap.seen[predicted] = 0.0, False
+        wall = np.full((2, 2), np.log(LETHAL_COST), np.float32)
+        pmap.set_prior(
+            PriorPatch(
+                2 * 56, 2 * 50, wall, np.full((2, 2), 0.3, np.float32), np.ones((2, 2), bool)
+            )
+        )
+        assert pmap.plan_cost()[predicted] == pytest.approx(cap, rel=1e-6)  # P_L ≈ 1
+        plans[cap] = {tuple(c) for c in pmap.plan(start, goal)}
+    assert DriveParams().prior_cap == pmap.blocked_above  # the costliest passable reading
+    assert (
+        trees in plans[DriveParams().prior_cap] and predicted not in plans[DriveParams().prior_cap]
+    )
+    assert predicted in plans[1000.0] and trees not in plans[1000.0]
+
+
 def test_path_cost_is_the_planners_own_count_and_a_near_equal_plan_keeps_the_path(setup):
     from mollsvc.sim.drive import _keep
 

@@ -39,7 +39,7 @@ from numpy.typing import NDArray
 from mollsvc.costs import COST_MIN, speed_mps
 from mollsvc.planning import cost_to_go, path_cost
 from mollsvc.sim.perception import Perception, Sensor
-from mollsvc.sim.planner import PlanningMap, PriorPatch, block_max, plan_weight
+from mollsvc.sim.planner import BLOCKED_ABOVE, PlanningMap, PriorPatch, block_max, plan_weight
 from mollsvc.sim.world import LETHAL_COST, World
 
 MODES = ("perception", "moll", "oracle")
@@ -65,7 +65,8 @@ class DriveParams:
     replan_hysteresis: a new plan replaces the path followed only if that path costs more
     than (1 + this) × the new plan;
     planning_resolution_m: planning cell size (a whole number of scene cells);
-    default_cost: assumed where nothing is known; objective, risk_z, prior_cap,
+    default_cost: assumed where nothing is known; objective, risk_z, prior_cap (default:
+    a predicted obstacle weighs as the costliest passable reading, `BLOCKED_ABOVE`),
     recheck_odds: the planner's (`PlanningMap`); goal_radius_m; stuck_s; guide_radius_m;
     max_time_s."""
 
@@ -83,7 +84,7 @@ class DriveParams:
     default_cost: float = 48.0
     objective: str = "cost"
     risk_z: float = 0.0
-    prior_cap: float = 1000.0
+    prior_cap: float = BLOCKED_ABOVE
     recheck_odds: float = 0.0
     goal_radius_m: float = 2.0
     stuck_s: float = 120.0

@@ -35,10 +35,14 @@ the truth of (`mark_lethal`, `reveal`) take the readings alone.
 The prior never blocks a cell perception has not seen (a prediction can be wrong),
 it only makes cells expensive — and at most `prior_cap` per metre: a prediction of
 "impassable" that is wrong costs the vehicle a detour, one that is right is confirmed by
-perception on approach, so weighing it as the lethal cost (`COST_MAX` per metre, over a
-thousand times an unknown cell's default) would send the vehicle on any detour through
-unknown ground up to a thousand times longer (measured on the bundled scene: MOLL wandered
-for 30 min on a course that perception alone finished in 13; README).
+perception on approach. The vehicle's default (`mollsvc.sim.drive.DriveParams`) is
+`BLOCKED_ABOVE`: a predicted obstacle weighs as much as the costliest reading that is
+still passable, so the planner never prefers testing a predicted wall to crossing trees
+it has seen passable (with a cap of 1000, below the trees' 10 000, the vehicle circled a
+courtyard on the LiDAR town, testing one predicted wall after another, instead of crossing
+the hedge before it); and less than the lethal cost `COST_MAX`, which had sent the vehicle
+on any detour through unknown ground (measured on the bundled scene before the re-plan
+hysteresis: MOLL wandered for 30 min on a course perception alone finished in 13; README).
 
 The planner minimises `objective`: "cost" — the distance-ratio cost itself (cost ×
 distance, the seed's); or "time" — seconds per metre at the speed model's speed for the
@@ -64,6 +68,10 @@ from mollsvc.planning import InvalidEndpoint, NoPath, least_cost_path
 from tiles.grid import GridSpec
 
 OBJECTIVES = ("time", "cost")
+
+BLOCKED_ABOVE = 30000.0
+"""A reading (distance ratio) at or above this is an obstacle; below it the ground is
+passable, however slowly (trees 10 000)."""
 
 
 def block_max(values: NDArray, factor: int, fill: float) -> NDArray:
@@ -115,7 +123,7 @@ class PlanningMap:
     grid: GridSpec
     factor: int
     default_cost: float = 48.0
-    blocked_above: float = 30000.0
+    blocked_above: float = BLOCKED_ABOVE
     objective: str = "cost"
     risk_z: float = 0.0
     prior_cap: float = COST_MAX
