@@ -11,6 +11,7 @@ step=5) on loopback.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import threading
 import time
@@ -26,7 +27,9 @@ from mollsvc.cli import UsageError
 from mollsvc.cli_experiments import experiment_hyperparameters, moll_learning_options
 from mollsvc.learning import LEARNERS
 from mollsvc.sample import sample_scene
+from mollsvc.service.missions import Hyperparameters
 from mollsvc.sim.courses import draw_courses
+from mollsvc.sim.drive import DriveParams
 from mollsvc.sim.table1 import format_table, plot_course, run_table1, summary, write_report
 from mollsvc.sim.transport import HttpClient
 from mollsvc.sim.world import sample_world
@@ -103,8 +106,15 @@ def run_demo(args: argparse.Namespace) -> int:
         print(f"  {line}", file=sys.stderr, flush=True)
 
     started = time.perf_counter()
-    results = run_table1(world, courses, new_client, log=log)
-    report = summary(results, courses)
+    params = DriveParams()
+    results = run_table1(world, courses, new_client, params=params, log=log)
+    report = {
+        "scene": scene,
+        "seed": args.seed,
+        "hyperparameters": (hyper or Hyperparameters()).to_dict(),  # MOLL's missions'
+        "drive": dataclasses.asdict(params),  # the vehicle's and its planner's
+        **summary(results, courses),
+    }
     report["missions"] = missions
     report["wall_s"] = round(time.perf_counter() - started, 1)
     folder = Path(settings.data_dir) / "demo"

@@ -10,6 +10,7 @@ from PIL import Image
 
 from api.cli import main
 from mollsvc.service.missions import MissionService
+from mollsvc.sim.drive import DriveParams
 
 
 def free_port() -> int:
@@ -39,4 +40,6 @@ def test_demo_runs_end_to_end_and_reports_the_comparison(tmp_path, capsys):
     (mission,) = report["missions"]
     summary = service.summary(mission)
     assert summary["hyperparameters"]["learner"] == "experts"
+    assert report["hyperparameters"] == summary["hyperparameters"]  # recorded with the results
+    assert report["drive"]["prior_cap"] == DriveParams().prior_cap
     assert len(summary["component_sigma_l"]) == 6
