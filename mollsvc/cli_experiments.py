@@ -463,7 +463,7 @@ def _aligned_drive(args, service: MissionService, name: str, world, shift) -> di
     from mollsvc.sim.world import misregistered
 
     world = misregistered(world, shift)  # what the vehicle meets on the ground
-    curve, mission = _drive_moll(args, service, name, world)
+    curve, mission = _drive_moll(args, service, name, world, learner=args.learner)
     grid = world.grid
     truth = to_log_cost(world.cost)
     unsensed = ~curve.sensed
@@ -502,6 +502,7 @@ def _cmd_alignment(args: argparse.Namespace) -> int:
     """The imposed shift is judged against what the same search finds with none imposed
     (the control): real label rasters sit a fraction of a metre off their imagery, so the
     vehicle-frame truth is the imposed shift plus that inherent offset."""
+    experiment_hyperparameters(args, args.learner)  # bad values fail here, before any driving
     service = _service(args)
     name, imagery_world, _ = _scene(args, service)
     shift = (-args.west, args.north)
@@ -520,6 +521,8 @@ def _cmd_alignment(args: argparse.Namespace) -> int:
         "scene": name,
         "driving_s_per_run": args.minutes * 60,
         **_far_report(args),
+        "learner": args.learner,
+        **_noise_report(args),
         **shifted,
         "imposed_on_cells_m": imposed.tolist(),
         "inherent_offset_m": inherent.round(4).tolist(),
@@ -696,14 +699,16 @@ def _noise_report(args: argparse.Namespace) -> dict:
     return {k: getattr(hyper, k) for k in keys}
 
 
-def _learner_option(p: argparse.ArgumentParser) -> None:
+def _learner_option(p: argparse.ArgumentParser, seed_too: bool = True) -> None:
+    """MOLL's learner and its settings; `seed_too`: the experiment also drives `seed`."""
     from mollsvc.learning import LEARNERS
 
     p.add_argument(
         "--learner",
         choices=LEARNERS,
         default="experts",
-        help="MOLL's learner (the seed's linear model is always driven too, for comparison)",
+        help="MOLL's learner"
+        + (" (the seed's linear model is always driven too, for comparison)" if seed_too else ""),
     )
     p.add_argument(
         "--shared-noise",
@@ -934,6 +939,7 @@ def add_experiment_commands(
         default="auto",
         help="what scores a shift (auto: pooled where the features have mixture memberships)",
     )
+    _learner_option(p, seed_too=False)
     _course_options(p)
     p.set_defaults(func=_cmd_alignment)
 

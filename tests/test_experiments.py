@@ -160,6 +160,11 @@ def test_alignment_experiment_reports_the_search_against_a_control_and_the_error
     assert report["median_error_before"] > 0 and report["median_error_after"] > 0
     assert report["within_one_step"] == bool(np.all(np.abs(report["error_m"]) <= 0.5))
     assert report["searched_extents_m"][0] == 6.0
+    # both drives are the experiments' MOLL learner, as recorded
+    assert report["learner"] == "experts" and report["correlation_m"] == 2.0
+    service = MissionService.open(str(tmp_path / "data"), None, 64 << 20)
+    for mission in (report["mission"], report["control"]["mission"]):
+        assert service.summary(mission)["hyperparameters"]["learner"] == "experts"
     with Image.open(out / "dubai-sample-alignment.png") as image:
         assert image.format == "PNG"
     printed = capsys.readouterr().out
