@@ -27,7 +27,6 @@ from mollsvc.cli import UsageError
 from mollsvc.cli_experiments import experiment_hyperparameters, moll_learning_options
 from mollsvc.learning import LEARNERS
 from mollsvc.sample import sample_scene
-from mollsvc.service.missions import Hyperparameters
 from mollsvc.sim.courses import draw_courses
 from mollsvc.sim.drive import DriveParams
 from mollsvc.sim.table1 import format_table, plot_course, run_table1, summary, write_report
@@ -111,11 +110,11 @@ def run_demo(args: argparse.Namespace) -> int:
     report = {
         "scene": scene,
         "seed": args.seed,
-        "hyperparameters": (hyper or Hyperparameters()).to_dict(),  # MOLL's missions'
+        "hyperparameters": hyper.to_dict(),  # MOLL's missions' (--learner is always given)
         "drive": dataclasses.asdict(params),  # the vehicle's and its planner's
         **summary(results, courses),
+        "missions": missions,
     }
-    report["missions"] = missions
     report["wall_s"] = round(time.perf_counter() - started, 1)
     folder = Path(settings.data_dir) / "demo"
     write_report(report, folder)

@@ -304,8 +304,9 @@ def test_by_default_a_predicted_obstacle_never_weighs_less_than_trees_seen_passa
     # wall; the default planner crosses the trees, a cap below their cost tests the wall
     _, _, world = setup
     start, goal, trees, predicted = (50, 30), (50, 70), (50, 50), (56, 50)
+    default = DriveParams().prior_cap
     plans = {}
-    for cap in (DriveParams().prior_cap, 1000.0):
+    for cap in (default, 1000.0):
         pmap = PlanningMap(world.grid, 2, prior_cap=cap)
         pmap.lethal_odds[:, 50] = pmap.lethal_clamp
         pmap.seen[:, 50] = True
@@ -319,10 +320,8 @@ def test_by_default_a_predicted_obstacle_never_weighs_less_than_trees_seen_passa
         )
         assert pmap.plan_cost()[predicted] == pytest.approx(cap, rel=1e-6)  # P_L ≈ 1
         plans[cap] = {tuple(c) for c in pmap.plan(start, goal)}
-    assert DriveParams().prior_cap == pmap.blocked_above  # the costliest passable reading
-    assert (
-        trees in plans[DriveParams().prior_cap] and predicted not in plans[DriveParams().prior_cap]
-    )
+    assert default == pmap.blocked_above  # the costliest passable reading
+    assert trees in plans[default] and predicted not in plans[default]
     assert predicted in plans[1000.0] and trees not in plans[1000.0]
 
 

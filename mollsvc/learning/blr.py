@@ -274,10 +274,16 @@ class SufficientStats:
     def _unpack(self, packed: Array) -> tuple[Array, Array, Array, Array, Array]:
         """G, b, q, below and (yy, n, sy) of a packed vector (views)."""
         k, t = self.k, self.thresholds.size
-        g, r = k * k + 2 * k, k * k + 2 * k + k * t
-        G = packed[: k * k].reshape(k, k)
-        below = packed[g:r].reshape(k, t)
-        return G, packed[k * k : k * k + k], packed[k * k + k : g], below, packed[r:]
+        b_end = k * k + k
+        q_end = b_end + k
+        below_end = q_end + k * t
+        return (
+            packed[: k * k].reshape(k, k),
+            packed[k * k : b_end],
+            packed[b_end:q_end],
+            packed[q_end:below_end].reshape(k, t),
+            packed[below_end:],
+        )
 
     def _accumulate(self, terms: Array, terms_low: Array | None = None) -> None:
         """Add a packed double-double (terms + terms_low) to the accumulator."""
