@@ -348,6 +348,35 @@ def test_path_cost_is_the_planners_own_count_and_a_near_equal_plan_keeps_the_pat
     assert not _keep(pmap, following, start, best.cells, False, 0.0)  # no hysteresis
 
 
+def test_a_vehicle_crawling_through_large_cells_is_not_held_back_by_re_plans():
+    # trees on 2.5 m cells (the LiDAR scenes' grid): at 0.3 m/s the vehicle needs 4 s to
+    # leave a cell's centre, and the map changes as it perceives, so it re-plans every
+    # 2 s; a re-plan that started from its own cell's centre sent it back each time (a
+    # LiDAR suburb course never reached a goal 2.15 m away, a prior pulled every 2 s)
+    import rasterio.transform
+
+    from mollsvc.costs import speed_mps
+    from mollsvc.sim.drive import waypoints
+    from mollsvc.sim.world import world_from_classes
+    from tiles.grid import GridSpec
+
+    grid = GridSpec("EPSG:2154", rasterio.transform.from_origin(0.0, 100.0, 2.5, 2.5), 40, 40)
+    world = world_from_classes(grid, np.zeros((40, 40), np.int16), ["tree canopy"])
+    pmap = PlanningMap(world.grid, 1)
+    start, goal = pmap.centre(np.array([[20, 20]]))[0], pmap.centre(np.array([[20, 26]]))[0]
+    params = DriveParams(max_time_s=200.0)
+    result = drive(world, start, goal, "perception", perception=PERFECT, params=params)
+    crawl = (15.0 - params.goal_radius_m) / float(speed_mps(np.array(10000.0)))  # 6 cells
+    assert result.finished and result.interventions == 0
+    assert result.time_s == pytest.approx(crawl, abs=1.0)
+    # off-centre, an edge neighbour is driven to straight, a diagonal one via the centre
+    ahead = pmap.centre(np.array([[21, 20], [22, 21]]))
+    straight = waypoints(pmap, np.array([[20, 20], [21, 20], [22, 21]]), ahead[-1])
+    np.testing.assert_array_equal(straight, ahead)
+    diagonal = waypoints(pmap, np.array([[20, 20], [21, 21]]), ahead[-1])
+    np.testing.assert_array_equal(diagonal, np.vstack([start, ahead[-1]]))
+
+
 def test_one_mission_driven_over_several_runs_learns_every_runs_batches(setup, course):
     service, scene, world = setup
     mission = service.create_mission(scene).id

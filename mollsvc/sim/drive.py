@@ -231,10 +231,7 @@ def drive(
                 else:
                     path = None
                 if cells is not None:
-                    # back to its own cell's centre first, so that it moves along grid
-                    # steps (a straight line from off-centre could cut a blocked corner),
-                    # then through cell centres, ending on the goal itself
-                    path = np.vstack([pmap.centre(cells)[:-1], goal_xy[None]])
+                    path = waypoints(pmap, cells, goal_xy)
                 planned_version = pmap.version
                 replans += 1
             next_plan = t + params.replan_s
@@ -295,6 +292,22 @@ def _event(t: float, kind: str, at: NDArray[np.float64], to: NDArray[np.float64]
     }
 
 
+def waypoints(
+    pmap: PlanningMap, cells: NDArray[np.int64], goal_xy: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """The points (x, y) the vehicle drives through to follow the plan `cells` (from the
+    cell it is in): the cell centres, ending on the goal itself. Its own cell's centre
+    comes first only when the first step is diagonal — a straight line from off-centre to
+    a diagonal neighbour could cut a blocked corner, while one to an edge neighbour stays
+    inside the two cells (their union is a rectangle). Going back to the centre on every
+    re-plan would hold a vehicle crawling through a large cell (0.3 m/s in trees: 4 s to
+    the edge of a 2.5 m cell) in place while its map changes every 2 s."""
+    points = np.vstack([pmap.centre(cells)[:-1], goal_xy[None]])
+    if len(cells) > 1 and np.abs(cells[1] - cells[0]).sum() == 1:
+        return points[1:]
+    return points
+
+
 def _keep(
     pmap: PlanningMap,
     path: NDArray[np.float64] | None,
@@ -306,10 +319,12 @@ def _keep(
     """Whether to keep following `path` (waypoints ahead) rather than the new plan `cells`
     (from `here`): only if it is not blocked and costs at most (1 + `hysteresis`) × the new
     plan, both on the map now."""
-    if hysteresis <= 0 or path is None or blocked_ahead or cells is None or len(path) < 2:
+    if hysteresis <= 0 or path is None or blocked_ahead or cells is None or len(path) == 0:
         return False
     ahead = np.array([here, *(pmap.cell_of(x, y) for x, y in path)], np.int64)
     ahead = ahead[np.r_[True, np.any(ahead[1:] != ahead[:-1], axis=1)]]
+    if len(ahead) < 2:  # already in the goal's cell, heading for the goal
+        return True
     cost = pmap.plan_cost()
     kept = path_cost(cost, ahead, pmap.resolution)
     return bool(
