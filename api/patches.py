@@ -35,8 +35,8 @@ def encode_patch(
     step: int = 1,
 ) -> tuple[bytes, str, dict[str, str]]:
     """(body, media type, headers) of the patch, one pixel per `step`×`step` scene cells
-    (the prediction at the block's cell (step // 2, step // 2); radius ≤ step ·
-    max_patch_radius_m).
+    (the prediction at the block's cell (step // 2, step // 2); radius ≤
+    max_patch_radius_px pixels).
 
     npy: float16 (3, rows, cols) = [cost, sigma, confident] with NaN where no data, or with
     scale=occupancy|nav2 one integer array (rows, cols); tif: georeferenced bands; json:
@@ -54,7 +54,7 @@ def encode_patch(
         )
     with service.precedence.urgent():  # sample batches pause meanwhile
         pred, grid = prior_patch(
-            service, mission, x, y, radius, crs, settings.max_patch_radius_m, step
+            service, mission, x, y, radius, crs, settings.max_patch_radius_px, step
         )
         return _encode(pred, grid, fmt, scale)
 

@@ -14,7 +14,7 @@ from typing import Literal
 from pydantic import BaseModel, Field
 from pydantic_settings import SettingsConfigDict
 
-from mollsvc.service.patches import MAX_PATCH_RADIUS_M
+from mollsvc.service.patches import MAX_PATCH_RADIUS_PX
 from workers.settings import WorkerSettings
 
 
@@ -33,7 +33,8 @@ class Settings(WorkerSettings):
     tokens: dict[str, Grant] = Field(default_factory=dict)
     cors_origins: list[str] = Field(default_factory=list)
     max_body_bytes: int = 16 * 1024 * 1024
-    max_patch_radius_m: float = MAX_PATCH_RADIUS_M
+    # the widest prior patch, in its pixels from the centre (`prior_patch`)
+    max_patch_radius_px: int = MAX_PATCH_RADIUS_PX
     max_json_patch_radius_m: float = 40.0
     tile_cache_mb: int = 64
     # threads of the tile render pool (other renders wait): more than the cores only contend

@@ -22,7 +22,7 @@ from mollsvc.features import FeatureParams
 from mollsvc.learning import POINT_ESTIMATES, FeatureMap
 from mollsvc.plots import png_figure
 from mollsvc.service.missions import Hyperparameters, MissionService, shift_cells
-from mollsvc.service.patches import MAX_PATCH_RADIUS_M, widest_radius_m
+from mollsvc.service.patches import MAX_PATCH_RADIUS_PX, widest_radius_m
 from mollsvc.service.scenes import ingest, register_sample_scene
 from mollsvc.sim.courses import draw_courses
 from mollsvc.sim.drive import DriveParams
@@ -213,7 +213,7 @@ def _drive_moll(
     from mollsvc.cli import UsageError
     from mollsvc.sim.learning_curve import moll_curve
 
-    _check_far_reach(args, world)
+    _check_reach(args, world)
     try:
         courses = draw_courses(world, 50, seed=args.seed, min_distance_m=args.min_distance)
     except ValueError as exc:
@@ -232,10 +232,13 @@ def _drive_moll(
 
 
 def _check_far_patch(args: argparse.Namespace) -> None:
-    """--far-radius/--far-resolution/--far-every, before the scene is ingested."""
+    """--patch-radius/--far-radius/--far-resolution/--far-every, before the scene is
+    ingested (their reach on the scene's grid: `_check_reach`)."""
     from mollsvc.cli import UsageError
 
     near = getattr(args, "patch_radius", DriveParams().patch_radius_m)
+    if not near > 0:
+        raise UsageError("--patch-radius must be > 0 m")
     if args.far_radius < 0:
         raise UsageError("--far-radius must be ≥ 0 m (0: no far patch)")
     if args.far_radius and not (args.far_resolution > 0 and args.far_every > 0):
@@ -247,17 +250,23 @@ def _check_far_patch(args: argparse.Namespace) -> None:
         )
 
 
-def _check_far_reach(args: argparse.Namespace, world) -> None:
-    """The far patch within the service's reach on this scene: MAX_PATCH_RADIUS_M per scene
-    cell of its pixels (`mollsvc.service.patches.prior_patch`)."""
+def _check_reach(args: argparse.Namespace, world) -> None:
+    """The near and far patches within the service's reach on this scene:
+    MAX_PATCH_RADIUS_PX of their pixels (`mollsvc.service.patches.prior_patch`)."""
     from mollsvc.cli import UsageError
 
-    far_step = _with_far_patch(DriveParams(), args).far_step(world.grid.resolution)
-    if args.far_radius > widest_radius_m(far_step):
+    cell = world.grid.resolution
+    near = getattr(args, "patch_radius", DriveParams().patch_radius_m)
+    if not 0 < near <= widest_radius_m(cell):
         raise UsageError(
-            f"--far-radius must be ≤ {widest_radius_m(far_step):g} m at "
-            f"{far_step * world.grid.resolution:g} m pixels ({MAX_PATCH_RADIUS_M:g} m per "
-            "scene cell of a pixel)"
+            f"--patch-radius must be in (0, {widest_radius_m(cell):g}] m on {cell:g} m cells "
+            f"({MAX_PATCH_RADIUS_PX} cells)"
+        )
+    far_step = _with_far_patch(DriveParams(), args).far_step(cell)
+    if args.far_radius > widest_radius_m(cell, far_step):
+        raise UsageError(
+            f"--far-radius must be ≤ {widest_radius_m(cell, far_step):g} m at "
+            f"{far_step * cell:g} m pixels ({MAX_PATCH_RADIUS_PX} pixels)"
         )
 
 
@@ -278,11 +287,9 @@ def _cmd_table1(args: argparse.Namespace) -> int:
         raise UsageError("--replan-hysteresis must be ≥ 0 and --prior-cap > 0")
     if not 0 <= args.recheck_odds < PlanningMap.lethal_clamp:
         raise UsageError(f"--recheck-odds must be in [0, {PlanningMap.lethal_clamp:g}) nats")
-    if not 0 < args.patch_radius <= MAX_PATCH_RADIUS_M:
-        raise UsageError(f"--patch-radius must be in (0, {MAX_PATCH_RADIUS_M:g}] m")
     service = _service(args)
     name, world, image = _scene(args, service)
-    _check_far_reach(args, world)
+    _check_reach(args, world)
     try:
         courses = draw_courses(
             world,
@@ -877,7 +884,8 @@ def add_experiment_commands(
         "--patch-radius",
         type=float,
         default=DriveParams().patch_radius_m,
-        help=f"radius (m) of the prior patch MOLL pulls every 2 s (≤ {MAX_PATCH_RADIUS_M:g})",
+        help=f"radius (m) of the prior patch MOLL pulls every 2 s (≤ {MAX_PATCH_RADIUS_PX} "
+        "scene cells)",
     )
     p.add_argument(
         "--risk-z",

@@ -89,14 +89,16 @@ def test_table1_drives_missions_with_the_noise_and_confidence_it_is_given(tmp_pa
     assert "correlation_m" in capsys.readouterr().err
     assert main([*argv, "--data-dir", str(tmp_path / "other"), "--prior-cost", "3"]) == 2
     assert "prior_cost" in capsys.readouterr().err
-    assert main([*argv, "--data-dir", str(tmp_path / "other"), "--patch-radius", "300"]) == 2
-    assert "--patch-radius must be in (0, 250] m" in capsys.readouterr().err
+    assert main([*argv, "--data-dir", str(tmp_path / "other"), "--patch-radius", "0"]) == 2
+    assert "--patch-radius must be > 0 m" in capsys.readouterr().err
     assert main([*argv, "--data-dir", str(tmp_path / "other"), "--recheck-odds", "-1"]) == 2
     assert "--recheck-odds must be in [0, 10) nats" in capsys.readouterr().err
     assert main([*argv, "--data-dir", str(tmp_path / "other"), "--far-radius", "60"]) == 2
     assert "must exceed --patch-radius" in capsys.readouterr().err
     assert not (tmp_path / "other").exists()
-    # the far patch's reach is checked against the scene's cells (2.5 m pixels: 5 cells)
+    # the patches' reach is checked against the scene's cells (0.5 m; 2.5 m pixels: 5 cells)
+    assert main([*argv, "--patch-radius", "300", "--far-radius", "400"]) == 2
+    assert "--patch-radius must be in (0, 250] m on 0.5 m cells" in capsys.readouterr().err
     assert main([*argv, "--far-radius", "1300", "--far-resolution", "2.5"]) == 2
     assert "--far-radius must be ≤ 1250 m at 2.5 m pixels" in capsys.readouterr().err
 

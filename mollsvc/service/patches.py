@@ -12,14 +12,18 @@ from mollsvc.errors import InvalidParameters
 from mollsvc.service.missions import MissionService, Prediction
 from tiles.grid import GridSpec, transform_xy
 
-MAX_PATCH_RADIUS_M = 250.0
-"""The widest prior patch served by default (m): 500 m square, 1 M cells at 0.5 m."""
+MAX_PATCH_RADIUS_PX = 500
+"""The widest prior patch served by default, in its pixels from the centre: 1001 × 1001
+pixels, 1 M cells (250 m at 0.5 m cells, 1250 m at 2.5 m)."""
 
 
-def widest_radius_m(step: int, max_radius_m: float = MAX_PATCH_RADIUS_M) -> float:
-    """The widest patch of `step`×`step`-cell pixels (m): as many cells as the widest
-    full-resolution one, `max_radius_m`."""
-    return max_radius_m * step
+def widest_radius_m(
+    resolution_m: float, step: int = 1, max_radius_px: int = MAX_PATCH_RADIUS_PX
+) -> float:
+    """The widest patch (m) of `step`×`step`-cell pixels on a grid of `resolution_m`
+    cells: `max_radius_px` pixels — a coarse patch reaches `step` times as far for no
+    more pixels."""
+    return max_radius_px * step * resolution_m
 
 
 def prior_patch(
@@ -29,7 +33,7 @@ def prior_patch(
     y: float,
     radius_m: float,
     crs: str | None = None,
-    max_radius_m: float = MAX_PATCH_RADIUS_M,
+    max_radius_px: int = MAX_PATCH_RADIUS_PX,
     step: int = 1,
 ) -> tuple[Prediction, GridSpec]:
     """The square patch of scene cells covering the circle of `radius_m` around (x, y).
@@ -37,20 +41,23 @@ def prior_patch(
     (x, y) in `crs` (default the scene's); returns the prediction and the patch's grid
     (scene CRS; pixels of `step`×`step` scene cells on the lattice of such blocks from
     the scene's origin, each the prediction at its block's cell (step // 2, step // 2)).
-    A coarse patch may reach `step` times as far as a full-resolution one (radius ≤ step ·
-    max_radius_m): it holds no more cells. Cells outside the scene come back as NaN cost.
+    The radius is at most `max_radius_px` pixels (`widest_radius_m`): a coarse patch
+    reaches `step` times as far as a full-resolution one for no more pixels. Cells
+    outside the scene come back as NaN cost.
     """
     if not (math.isfinite(x) and math.isfinite(y)):
         raise InvalidParameters("x and y must be finite numbers")
     if isinstance(step, bool) or not isinstance(step, numbers.Integral) or step < 1:
         raise InvalidParameters(f"step must be a whole number of cells ≥ 1, got {step!r}")
     step = int(step)
-    widest = widest_radius_m(step, max_radius_m)
-    if not (0 < radius_m <= widest):
-        what = "" if step == 1 else f" at step {step} ({step} × {max_radius_m:g} m)"
-        raise InvalidParameters(f"radius must be in (0, {widest:g}] m{what}, got {radius_m:g}")
     record = service.mission(mission_id)
     grid = service.scenes.open(record.scene).grid
+    widest = widest_radius_m(grid.resolution, step, max_radius_px)
+    if not (0 < radius_m <= widest):
+        raise InvalidParameters(
+            f"radius must be in (0, {widest:g}] m ({max_radius_px} pixels of "
+            f"{step * grid.resolution:g} m at step {step}), got {radius_m:g}"
+        )
     sx, sy = transform_xy(np.array([x]), np.array([y]), crs or grid.crs, grid.crs)
     cx, cy = float(sx[0]), float(sy[0])
     left, bottom, right, top = grid.bounds
