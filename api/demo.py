@@ -4,8 +4,8 @@ Table-1 comparison and the viewer URL, write the plots, keep serving until Ctrl-
 
 MOLL's vehicle talks to the server exactly as a real one: npy sample batches every tick
 (POST /missions/{m}/samples, with its position, so the map viewer shows the track) and a
-75 m prior patch every 2 s and a coarse 250 m one every 10 s (GET /missions/{m}/prior,
-step=5) on loopback.
+75 m prior patch every 2 s and a coarse 1000 m one every 10 s (GET /missions/{m}/prior,
+step=5: the whole bundled scene at 2.5 m pixels) on loopback.
 """
 
 from __future__ import annotations

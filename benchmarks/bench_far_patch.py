@@ -1,15 +1,18 @@
-"""The simulated vehicle's far prior patch: a coarse 250 m patch against the full-resolution
-one it stands for and against the 75 m near patch, in one process on the same mission.
+"""The simulated vehicle's far prior patch: the coarse patch `DriveParams` pulls (1000 m at
+2.5 m pixels) against the full-resolution one it stands for and against the 75 m near
+patch, in one process on the same mission.
 
-Scene: the bundled sample (a Dubai image at 0.5 m, 300 m × 300 m) in a temporary data dir.
+Scene: the bundled sample (a Dubai image at 0.5 m, 563 m × 529 m: the far patch holds all
+of it) in a temporary data dir.
 Mission: the experiments' `experts` learner, trained by one simulated MOLL drive of
 TRAIN_S seconds on a seeded course (75 m patch only), so every patch below predicts with
 the same posterior. Patches (`mollsvc.service.patches.prior_patch`, in-process, the paging
 cache warm after one untimed call of each) around REPEATS points spread over the scene:
 
 - far: radius FAR_RADIUS_M at step FAR_STEP (2.5 m pixels): what `DriveParams` pulls;
-- references: the full-resolution patch of the same radius (what the far one replaces), and
-  the 75 m near patch pulled every 2 s.
+- references: the full-resolution patch of the same radius (what the far one replaces;
+  beyond the service's 500-pixel limit, asked for here without it), and the 75 m near
+  patch pulled every 2 s.
 
 Each case gives the median and p90 wall time per patch, the cells predicted, and the
 ratio of its time to the far patch's. Checked: each far pixel equals the full-resolution
@@ -41,7 +44,11 @@ from mollsvc.sim.transport import InProcessClient
 from mollsvc.sim.world import sample_world
 
 TRAIN_S = 90.0
-FAR_RADIUS_M, FAR_STEP, NEAR_RADIUS_M = 250.0, 5, 75.0
+FAR_RADIUS_M, NEAR_RADIUS_M = DriveParams().far_radius_m, 75.0
+FAR_STEP = DriveParams().far_step(0.5)  # on the bundled scene's 0.5 m cells
+FAR = f"far ({FAR_RADIUS_M:g} m, {FAR_STEP * 0.5:g} m pixels)"
+FULL = f"full resolution ({FAR_RADIUS_M:g} m, 0.5 m)"
+UNLIMITED_PX = 10**6
 HYPER = Hyperparameters(learner="experts", correlation_m=2.0, prior_cost=48.0)
 
 
@@ -89,11 +96,9 @@ def main() -> int:
             for _ in range(args.repeats)
         ]
         cases = {
-            "far (250 m, 2.5 m pixels)": lambda x, y: prior_patch(
-                service, mission, x, y, FAR_RADIUS_M, step=FAR_STEP
-            ),
-            "full resolution (250 m, 0.5 m)": lambda x, y: prior_patch(
-                service, mission, x, y, FAR_RADIUS_M
+            FAR: lambda x, y: prior_patch(service, mission, x, y, FAR_RADIUS_M, step=FAR_STEP),
+            FULL: lambda x, y: prior_patch(
+                service, mission, x, y, FAR_RADIUS_M, max_radius_px=UNLIMITED_PX
             ),
             "near (75 m, 0.5 m)": lambda x, y: prior_patch(service, mission, x, y, NEAR_RADIUS_M),
         }
@@ -102,8 +107,8 @@ def main() -> int:
             pred, _ = fn(*points[0])
             cells[name] = pred.cost.size
         # the far patch is the full one at its blocks' centre cells
-        far, _ = cases["far (250 m, 2.5 m pixels)"](*points[0])
-        full, _ = cases["full resolution (250 m, 0.5 m)"](*points[0])
+        far, _ = cases[FAR](*points[0])
+        full, _ = cases[FULL](*points[0])
         d_row = int(far.window.row_off) + FAR_STEP // 2 - int(full.window.row_off)
         d_col = int(far.window.col_off) + FAR_STEP // 2 - int(full.window.col_off)
         rows = d_row + FAR_STEP * np.arange(far.cost.shape[0])
@@ -117,7 +122,7 @@ def main() -> int:
             )
         times = {name: timed(fn, points) for name, fn in cases.items()}
 
-    far_median = statistics.median(times["far (250 m, 2.5 m pixels)"])
+    far_median = statistics.median(times[FAR])
     rows_out = []
     for name, t in times.items():
         median = statistics.median(t)

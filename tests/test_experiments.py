@@ -47,7 +47,7 @@ def test_table1_on_the_sample_scene(tmp_path, capsys):
     assert report["prior_cost"] == 48.0 and report["patch_radius_m"] == 75.0
     assert report["point_estimate"] == "mean"
     assert (report["far_radius_m"], report["far_resolution_m"], report["far_every_s"]) == (
-        250.0,
+        1000.0,
         2.5,
         10.0,
     )

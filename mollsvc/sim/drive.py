@@ -75,7 +75,7 @@ class DriveParams:
     push_every_s: float = 0.2
     prior_every_s: float = 2.0
     patch_radius_m: float = 75.0
-    far_radius_m: float = 250.0
+    far_radius_m: float = 1000.0
     far_resolution_m: float = 2.5
     far_every_s: float = 10.0
     replan_s: float = 2.0
