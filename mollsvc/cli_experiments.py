@@ -282,6 +282,7 @@ def _with_far_patch(params: DriveParams, args: argparse.Namespace) -> DriveParam
 def _cmd_table1(args: argparse.Namespace) -> int:
     from mollsvc.cli import UsageError
 
+    args.learner = scene_learner(args)
     experiment_hyperparameters(args, args.learner)  # bad values fail here, before any driving
     if args.replan_hysteresis < 0 or not args.prior_cap > 0:
         raise UsageError("--replan-hysteresis must be ≥ 0 and --prior-cap > 0")
@@ -360,6 +361,7 @@ def _cmd_learning_curve(args: argparse.Namespace) -> int:
     from mollsvc.sim import learning_curve as lc
     from mollsvc.sim.world import DEFAULT_CLASS_COSTS
 
+    args.learner = scene_learner(args)
     experiment_hyperparameters(args, args.learner)  # bad values fail here, before any driving
     service = _service(args)
     name, world, _ = _scene(args, service)
@@ -509,6 +511,7 @@ def _cmd_alignment(args: argparse.Namespace) -> int:
     """The imposed shift is judged against what the same search finds with none imposed
     (the control): real label rasters sit a fraction of a metre off their imagery, so the
     vehicle-frame truth is the imposed shift plus that inherent offset."""
+    args.learner = scene_learner(args)
     experiment_hyperparameters(args, args.learner)  # bad values fail here, before any driving
     service = _service(args)
     name, imagery_world, _ = _scene(args, service)
@@ -706,6 +709,16 @@ def _noise_report(args: argparse.Namespace) -> dict:
     return {k: getattr(hyper, k) for k in keys}
 
 
+def scene_learner(args: argparse.Namespace) -> str:
+    """MOLL's learner for the experiment's scene: --learner if given, else the best
+    measured on its kind of input (Table 1 in the README) — `seed` on a scene of elevation
+    only (the LiDAR tiles), `experts` on imagery (the bundled scene included)."""
+    if args.learner:
+        return args.learner
+    elevation_only = not args.image and any(getattr(args, k) for k in ELEVATION_OPTIONS)
+    return "seed" if elevation_only else "experts"
+
+
 def _learner_option(p: argparse.ArgumentParser, seed_too: bool = True) -> None:
     """MOLL's learner and its settings; `seed_too`: the experiment also drives `seed`."""
     from mollsvc.learning import LEARNERS
@@ -713,9 +726,9 @@ def _learner_option(p: argparse.ArgumentParser, seed_too: bool = True) -> None:
     p.add_argument(
         "--learner",
         choices=LEARNERS,
-        default="experts",
-        help="MOLL's learner"
-        + (" (the seed's linear model is always driven too, for comparison)" if seed_too else ""),
+        help="MOLL's learner (default by the scene, `scene_learner`: seed on elevation only, "
+        "experts on imagery)"
+        + ("; the seed's linear model is always driven too, for comparison" if seed_too else ""),
     )
     p.add_argument(
         "--shared-noise",

@@ -307,8 +307,8 @@ def test_context_windows_that_cannot_be_computed_are_refused_before_any_ingest(t
 
 def test_table1_on_a_lidar_scene_of_elevation_only(tmp_path, capsys, shared_data):
     """A georeferenced LiDAR class raster with its DSM and DTM, no imagery: the scene is
-    ingested from the elevation, the classes get the default table's LiDAR costs, and the
-    course plot is drawn on the DSM."""
+    ingested from the elevation, the classes get the default table's LiDAR costs, MOLL
+    learns with `seed`, and the course plot is drawn on the DSM."""
     out = tmp_path / "out"
     argv = ["experiment", "table1", "--data-dir", str(tmp_path / "data"), "--out", str(out)]
     lidar = lidar_scene(shared_data, "0292_6833")
@@ -317,6 +317,8 @@ def test_table1_on_a_lidar_scene_of_elevation_only(tmp_path, capsys, shared_data
     report = json.loads((out / "table1.json").read_text())
     assert report["scene"] == "derived_0292_6833_dsm_2p5m"
     assert all(report["courses"][0][m]["finished"] for m in ("perception", "moll", "oracle"))
+    # on elevation alone MOLL drives the seed's linear learner by default (no second column)
+    assert report["learner"] == "seed" and set(report["median"]) == {"perception", "moll", "oracle"}
     scene = MissionService.open(str(tmp_path / "data")).scenes.open(report["scene"])
     assert {"dsm", "dtm"} <= set(scene.layers) and "image" not in scene.layers
     with Image.open(out / "derived_0292_6833_dsm_2p5m-course-0.png") as image:
