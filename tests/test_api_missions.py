@@ -345,3 +345,30 @@ def test_feature_set_is_taken_by_id_never_by_path(client, ref) -> None:
     r = client.post("/missions", json={"scene": "dubai-sample", "feature_set": ref})
     assert 400 <= r.status_code < 500
     assert "root:" not in r.text
+
+
+def test_a_patch_over_the_scene_edge_predicts_its_scene_cells_only(client, trained) -> None:
+    """Hanging over the scene's upper-left corner, a patch (full-resolution and coarse) is
+    the prediction of the same cells in a window on the scene, and NaN off it."""
+    from mollsvc.service.patches import prior_patch
+
+    service = client.app.state.service
+    grid = service.scenes.open("dubai-sample").grid
+    x, y = grid.transform.c + 20.0, grid.transform.f - 30.0  # 40 × 60 cells from the corner
+    for step in (1, 4):
+        over, patch_grid = prior_patch(service, trained, x, y, 60.0, step=step)
+        row0, col0 = int(over.window.row_off), int(over.window.col_off)
+        assert row0 < 0 and col0 < 0
+        ri, ci = np.arange(over.cost.shape[0]), np.arange(over.cost.shape[1])
+        on_rows, on_cols = ri[row0 + step * ri >= 0], ci[col0 + step * ci >= 0]
+        first_row, first_col = row0 + step * on_rows[0], col0 + step * on_cols[0]
+        inside = Window(first_col, first_row, step * len(on_cols), step * len(on_rows))
+        on = service.predict(trained, inside, step=step)
+        part = np.ix_(on_rows, on_cols)
+        np.testing.assert_array_equal(over.cost[part], on.cost)
+        np.testing.assert_array_equal(over.sigma[part], on.sigma)
+        np.testing.assert_array_equal(over.confident[part], on.confident)
+        off = np.ones(over.cost.shape, bool)
+        off[part] = False
+        assert np.isnan(over.cost[off]).all() and not over.confident[off].any()
+        assert patch_grid.transform.a == step * grid.resolution

@@ -857,24 +857,40 @@ def predict_window(
         raise InvalidParameters(f"step must be a whole number of cells ≥ 1, got {step}")
     d_row, d_col = shift_cells(*offset, scene.grid.resolution)
     reader = scene.reader(feature_layer_name(featureset_id))
-    if step == 1:
-        shifted = Window(
-            window.col_off + d_col, window.row_off + d_row, window.width, window.height
-        )
-        mu, sigma, valid = predict_stack(model, reader, shifted, fmap)
-    else:
+    height, width = scene.grid.height, scene.grid.width
+    if step > 1:
         n_rows, n_cols = -(-int(window.height) // step), -(-int(window.width) // step)
         window = Window(window.col_off, window.row_off, n_cols * step, n_rows * step)
         rows = int(window.row_off) + d_row + step // 2 + step * np.arange(n_rows)
         cols = int(window.col_off) + d_col + step // 2 + step * np.arange(n_cols)
         rr, cc = np.meshgrid(rows, cols, indexing="ij")
-        mu, sigma, valid = (
-            a.reshape(n_rows, n_cols)
-            for a in predict_cells(model, reader, rr.ravel(), cc.ravel(), fmap)
-        )
+        inside = (rr >= 0) & (rr < height) & (cc >= 0) & (cc < width)
+        mu, sigma, valid = _outside(inside.shape)
+        if inside.any():  # only the scene's cells are predicted (a far patch may hang over)
+            mu[inside], sigma[inside], valid[inside] = predict_cells(
+                model, reader, rr[inside], cc[inside], fmap
+            )
+    else:
+        r0, c0 = int(window.row_off) + d_row, int(window.col_off) + d_col
+        r1, c1 = r0 + int(window.height), c0 + int(window.width)
+        mu, sigma, valid = _outside((r1 - r0, c1 - c0))
+        i0, i1, j0, j1 = max(r0, 0), min(r1, height), max(c0, 0), min(c1, width)
+        if i0 < i1 and j0 < j1:  # the part of the window on the scene
+            part = Window(j0, i0, j1 - j0, i1 - i0)
+            at = np.s_[i0 - r0 : i1 - r0, j0 - c0 : j1 - c0]
+            mu[at], sigma[at], valid[at] = predict_stack(model, reader, part, fmap)
     cost = np.where(valid, from_log_cost(mu), np.nan).astype(np.float32)
     sigma = np.where(valid, sigma, np.nan).astype(np.float32)
     return Prediction(window, cost, sigma, valid & (sigma < confidence_sigma), version, mu)
+
+
+def _outside(shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """μ, σ_p (NaN) and validity (False) of cells off the scene."""
+    return (
+        np.full(shape, np.nan, np.float32),
+        np.full(shape, np.nan, np.float32),
+        np.zeros(shape, bool),
+    )
 
 
 def predict_stack(
