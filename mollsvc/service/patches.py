@@ -14,7 +14,7 @@ from tiles.grid import GridSpec, transform_xy
 
 MAX_PATCH_RADIUS_PX = 500
 """The widest prior patch served by default, in its pixels from the centre: 1001 × 1001
-pixels, 1 M cells (250 m at 0.5 m cells, 1250 m at 2.5 m)."""
+pixels (at full resolution 250 m on 0.5 m cells, 1250 m on 2.5 m)."""
 
 
 def widest_radius_m(
