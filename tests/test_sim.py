@@ -467,3 +467,28 @@ def test_a_far_patch_is_pulled_before_the_near_one_and_reaches_the_planning_map(
     for di in (0, 1):
         for dj in (0, 1):
             np.testing.assert_allclose(cost[i + di, j + dj], expected, rtol=1e-5)
+
+
+def test_the_far_patch_asks_only_for_what_reaches_the_scene_and_plans_the_same(setup, course):
+    """A 1000 m far patch on the bundled scene (563 m × 529 m) is mostly off it; the vehicle
+    asks for no more than reaches the scene's farthest edge, and its planning map is the
+    same as with the whole square."""
+    service, scene, world = setup
+    client = InProcessClient(service, service.create_mission(scene).id)
+    drive(
+        world, course.start, course.goal, "moll", client=client, params=DriveParams(max_time_s=20.0)
+    )
+    params = DriveParams()
+    left, bottom, right, top = world.grid.bounds
+    x, y = (left + right) / 2, (top + bottom) / 2
+    radius = params.far_radius(world.grid, x, y)
+    assert max(right - left, top - bottom) / 2 < radius < 300.0 < params.far_radius_m
+    assert params.far_radius(world.grid, left + 1.0, top - 1.0) < 600.0
+    step = params.far_step(world.grid.resolution)
+    maps = []
+    for r in (radius, params.far_radius_m):
+        pmap = PlanningMap(world.grid, 2)
+        pmap.set_prior(client.prior(x, y, r, step))
+        maps.append(pmap.prior)
+    assert np.isfinite(maps[0]).any()  # confident somewhere, after 20 s of learning
+    np.testing.assert_array_equal(maps[0], maps[1])

@@ -41,6 +41,7 @@ from mollsvc.planning import cost_to_go, path_cost
 from mollsvc.sim.perception import Perception, Sensor
 from mollsvc.sim.planner import BLOCKED_ABOVE, PlanningMap, PriorPatch, block_max, plan_weight
 from mollsvc.sim.world import LETHAL_COST, World
+from tiles.grid import GridSpec
 
 MODES = ("perception", "moll", "oracle")
 
@@ -94,6 +95,14 @@ class DriveParams:
     def far_step(self, resolution_m: float) -> int:
         """Scene cells (of `resolution_m`) per far-patch pixel along each axis."""
         return max(1, round(self.far_resolution_m / resolution_m))
+
+    def far_radius(self, grid: GridSpec, x: float, y: float) -> float:
+        """The far patch's radius (m) at (x, y) in the scene CRS: `far_radius_m`, or less
+        where that already reaches past the scene's farthest edge (plus one far pixel) —
+        the patch is a square, and beyond the scene it holds only NaN."""
+        left, bottom, right, top = grid.bounds
+        reach = max(x - left, right - x, y - bottom, top - y)
+        return min(self.far_radius_m, reach + self.far_step(grid.resolution) * grid.resolution)
 
 
 @dataclass
@@ -214,7 +223,8 @@ def drive(
                 next_push = t + min(params.push_every_s, params.prior_every_s) - 1e-9
             if t >= next_prior:
                 if params.far_radius_m > 0 and t >= next_far:
-                    pmap.set_prior(client.prior(pos[0], pos[1], params.far_radius_m, far_step))
+                    radius = params.far_radius(world.grid, pos[0], pos[1])
+                    pmap.set_prior(client.prior(pos[0], pos[1], radius, far_step))
                     next_far = t + params.far_every_s - 1e-9
                 pmap.set_prior(client.prior(pos[0], pos[1], params.patch_radius_m))
                 next_prior = t + params.prior_every_s
