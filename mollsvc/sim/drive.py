@@ -4,8 +4,9 @@ plans and drives from a start to a goal; time, distance and interventions are co
 Modes: "perception" — perceived costs, `default_cost` elsewhere; "moll" — also the
 mission's prior where confident, samples pushed every `push_every_s` and a prior patch
 pulled every `prior_every_s` (and, every `far_every_s` just before it, a coarse far patch
-of `far_radius_m`: beyond the near patch the planner then weighs the prior too, instead
-of the default cost — where the near patch reaches, it overrides the far one); "oracle" —
+of up to `far_radius_m`, `DriveParams.far_radius`: beyond the near patch the planner
+then weighs the prior too, instead of the default cost — where the near patch reaches,
+it overrides the far one); "oracle" —
 the true cost map as a confident prior everywhere (the limit of what any prior can give).
 
 Vehicle model: speed = `mollsvc.costs.speed_mps` of the true cost of the cell it is in;
