@@ -231,12 +231,17 @@ def _drive_moll(
     )
 
 
+def _near_radius(args: argparse.Namespace) -> float:
+    """--patch-radius where the command has it (table1), else the vehicle's default (m)."""
+    return getattr(args, "patch_radius", DriveParams().patch_radius_m)
+
+
 def _check_far_patch(args: argparse.Namespace) -> None:
     """--patch-radius/--far-radius/--far-resolution/--far-every, before the scene is
     ingested (their reach on the scene's grid: `_check_reach`)."""
     from mollsvc.cli import UsageError
 
-    near = getattr(args, "patch_radius", DriveParams().patch_radius_m)
+    near = _near_radius(args)
     if not near > 0:
         raise UsageError("--patch-radius must be > 0 m")
     if args.far_radius < 0:
@@ -256,7 +261,7 @@ def _check_reach(args: argparse.Namespace, world) -> None:
     from mollsvc.cli import UsageError
 
     cell = world.grid.resolution
-    near = getattr(args, "patch_radius", DriveParams().patch_radius_m)
+    near = _near_radius(args)
     if not 0 < near <= widest_radius_m(cell):
         raise UsageError(
             f"--patch-radius must be in (0, {widest_radius_m(cell):g}] m on {cell:g} m cells "
