@@ -293,6 +293,8 @@ def _cmd_table1(args: argparse.Namespace) -> int:
         raise UsageError("--replan-hysteresis must be ≥ 0 and --prior-cap > 0")
     if not 0 <= args.recheck_odds < PlanningMap.lethal_clamp:
         raise UsageError(f"--recheck-odds must be in [0, {PlanningMap.lethal_clamp:g}) nats")
+    if not 0 <= args.reread <= 60:
+        raise UsageError("--reread must be in [0, 60] s")
     service = _service(args)
     name, world, image = _scene(args, service)
     _check_reach(args, world)
@@ -331,6 +333,7 @@ def _cmd_table1(args: argparse.Namespace) -> int:
         prior_cap=args.prior_cap,
         risk_z=args.risk_z,
         recheck_odds=args.recheck_odds,
+        reread_s=args.reread,
     )
     results = run_table1(world, courses, new_client, columns=columns, params=params, log=log)
     report = {
@@ -340,6 +343,7 @@ def _cmd_table1(args: argparse.Namespace) -> int:
         "replan_hysteresis": params.replan_hysteresis,
         "prior_cap": params.prior_cap,
         "recheck_odds": params.recheck_odds,
+        "reread_s": params.reread_s,
         "risk_z": params.risk_z,
         "patch_radius_m": params.patch_radius_m,
         **_far_report(args),
@@ -897,6 +901,13 @@ def add_experiment_commands(
         default=DriveParams().recheck_odds,
         help="a seen cell whose log-odds of impassable is in (0, this] nats is not blocked "
         "but weighs as a prediction of impassable (one lethal reading: 3)",
+    )
+    p.add_argument(
+        "--reread",
+        type=float,
+        default=DriveParams().reread_s,
+        help="how long (s) the vehicle stands to read again a cell ahead that one lethal "
+        "reading's worth of evidence blocks, before it plans round it (0: never)",
     )
     p.add_argument(
         "--patch-radius",

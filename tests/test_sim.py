@@ -492,3 +492,59 @@ def test_the_far_patch_asks_only_for_what_reaches_the_scene_and_plans_the_same(s
         maps.append(pmap.prior)
     assert np.isfinite(maps[0]).any()  # confident somewhere, after 20 s of learning
     np.testing.assert_array_equal(maps[0], maps[1])
+
+
+def test_a_misread_blocking_a_one_cell_gap_is_read_again_before_a_detour(monkeypatch):
+    # a wall of buildings with a gap one 2.5 m cell wide on the straight way to the goal
+    # and a detour round its end; perception is perfect but for one lethal misread of the
+    # gap, the first time it comes into range (on the LiDAR suburb such a misread at the
+    # edge of range sent the oracle itself on a detour of a kilometre)
+    import rasterio.transform
+
+    import mollsvc.sim.drive as drive_module
+    from mollsvc.costs import COST_MAX
+    from mollsvc.sim.world import world_from_classes
+    from tiles.grid import GridSpec
+
+    grid = GridSpec("EPSG:2154", rasterio.transform.from_origin(0.0, 150.0, 2.5, 2.5), 60, 60)
+    classes = np.zeros((60, 60), np.int16)  # ground
+    classes[30, 2:] = 1  # the wall, open round its western end …
+    classes[30, 30] = 0  # … and through its gap
+    world = world_from_classes(grid, classes, ["ground", "building"])
+    gap = grid.rowcol_to_xy(np.array([30]), np.array([30]))
+    misread = {"done": False}
+
+    class MisreadOnce(Sensor):
+        def sense(self, x, y, rng):
+            rows = super().sense(x, y, rng)
+            at_gap = (rows[:, 0] == gap[0][0]) & (rows[:, 1] == gap[1][0])
+            if at_gap.any() and not misread["done"]:
+                rows[at_gap, 2], misread["done"] = COST_MAX, True
+            return rows
+
+    pmap = PlanningMap(world.grid, 1)
+    start, goal = pmap.centre(np.array([[45, 30], [15, 30]]))
+    straight = drive(world, start, goal, "perception", perception=PERFECT)
+    monkeypatch.setattr(drive_module, "Sensor", MisreadOnce)
+    runs = {}
+    for reread_s in (1.0, 0.0):
+        misread["done"] = False
+        params = DriveParams(reread_s=reread_s)
+        for mode in ("perception", "oracle"):
+            runs[mode, reread_s] = drive(
+                world, start, goal, mode, perception=PERFECT, params=params
+            )
+            assert misread["done"] and runs[mode, reread_s].finished
+            misread["done"] = False
+    along = 75.0 - DriveParams().goal_radius_m  # 30 cells north, to within the goal radius
+    assert straight.rereads == 0 and straight.distance_m == pytest.approx(along, abs=1.0)
+    for mode in ("perception", "oracle"):
+        stood = runs[mode, 1.0]
+        assert stood.rereads == 1 and stood.interventions == 0
+        assert stood.distance_m == pytest.approx(straight.distance_m, abs=1e-6)
+        # one passable reading lifts the oracle's block, three perception's: ticks of 0.2 s
+        assert stood.time_s - straight.time_s == pytest.approx(0.2 if mode == "oracle" else 0.6)
+        detoured = runs[mode, 0.0]
+        # without: it turns for the end of the wall (here it stays in range, reads the gap
+        # again and comes back: 2–4 m more; out of range it would not come back)
+        assert detoured.rereads == 0 and detoured.distance_m > straight.distance_m + 1.0

@@ -11,7 +11,11 @@ the true cost map as a confident prior everywhere (the limit of what any prior c
 
 Vehicle model: speed = `mollsvc.costs.speed_mps` of the true cost of the cell it is in;
 it follows the planned path through planning-cell centres. Re-plans every `replan_s` and
-whenever its map says the next part of the path became impassable. A re-plan keeps the
+whenever its map says the next part of the path became impassable — unless no more than
+one lethal reading's worth of evidence blocks it (`PlanningMap.in_doubt_at`): then the
+vehicle first stands for up to `reread_s` and reads the cell again (a misread at the edge
+of the sensor's range, in a passage one cell wide, had sent it — the oracle too — on a
+detour of a kilometre). A re-plan keeps the
 path it follows unless that path now costs more than (1 + `replan_hysteresis`) × the new
 plan (both on the map now): a map that changes a little every pull (a learning
 prior) then does not turn the vehicle back and forth between two near-equal routes.
@@ -69,8 +73,9 @@ class DriveParams:
     planning_resolution_m: planning cell size (a whole number of scene cells);
     default_cost: assumed where nothing is known; objective, risk_z, prior_cap (default:
     a predicted obstacle weighs as the costliest passable reading, `BLOCKED_ABOVE`),
-    recheck_odds: the planner's (`PlanningMap`); goal_radius_m; stuck_s; guide_radius_m;
-    max_time_s."""
+    recheck_odds: the planner's (`PlanningMap`); reread_s: how long the vehicle stands to
+    read again a cell ahead that one lethal reading's worth of evidence blocks, before it
+    plans round it (0: never); goal_radius_m; stuck_s; guide_radius_m; max_time_s."""
 
     tick_hz: float = 5.0
     push_range_m: float = 12.0
@@ -88,6 +93,7 @@ class DriveParams:
     risk_z: float = 0.0
     prior_cap: float = BLOCKED_ABOVE
     recheck_odds: float = 0.0
+    reread_s: float = 1.0
     goal_radius_m: float = 2.0
     stuck_s: float = 120.0
     guide_radius_m: float = 30.0
@@ -120,6 +126,8 @@ class RunResult:
     events: list[dict] = field(default_factory=list, repr=False)
     """The interventions in order: {"t_s", "kind" ("lethal" | "stuck"), "at": [x, y] where
     the vehicle was, "to": [x, y] where the operator put it} (metres, scene CRS)."""
+    rereads: int = 0
+    """How often the vehicle stood to read again a cell ahead blocked in doubt."""
 
     @property
     def interventions(self) -> int:
@@ -148,6 +156,7 @@ class RunResult:
             "lethal_entries": self.lethal_entries,
             "stuck_events": self.stuck_events,
             "replans": self.replans,
+            "rereads": self.rereads,
             "events": self.events,
         }
 
@@ -206,10 +215,12 @@ def drive(
     step = float(plan_weight(np.array(COST_MIN), pmap.objective, pmap.blocked_above))
     best_dist, best_pose, best_t = remaining[pmap.cell_of(*pos)], pos.copy(), 0.0
     planned_version = -1
+    doubt_since: float | None = None  # since when a block in doubt has held the vehicle
+    rereads = 0
     events: list[dict] = []
     while t < params.max_time_s:
         if math.dist(pos, goal_xy) <= params.goal_radius_m:
-            return _result(mode, True, t, distance, replans, track, visited, events)
+            return _result(mode, True, t, distance, replans, track, visited, events, rereads)
         # perceive (and teach the service what the vehicle sees nearby)
         samples = sensor.sense(pos[0], pos[1], rng)
         rows, cols = world.grid.xy_to_rowcol(samples[:, 0], samples[:, 1])
@@ -229,9 +240,17 @@ def drive(
                     next_far = t + params.far_every_s - 1e-9
                 pmap.set_prior(client.prior(pos[0], pos[1], params.patch_radius_m))
                 next_prior = t + params.prior_every_s
-        # plan
+        # plan (or stand and read again a cell ahead blocked in doubt)
         blocked_ahead = path is not None and _blocked(pmap, path[:8])
-        if path is None or t >= next_plan or blocked_ahead:
+        rereading = False
+        if blocked_ahead and params.reread_s > 0 and _in_doubt(pmap, path[:8]):
+            if doubt_since is None:
+                doubt_since, rereads = t, rereads + 1
+            rereading = t - doubt_since < params.reread_s
+        if rereading:
+            pass
+        elif path is None or t >= next_plan or blocked_ahead:
+            doubt_since = None
             if pmap.version != planned_version or path is None or blocked_ahead:
                 here = pmap.cell_of(*pos)
                 if tuple(visited[-1]) != here:  # re-planned between two centres
@@ -248,7 +267,7 @@ def drive(
             next_plan = t + params.replan_s
         # move
         safe = pos.copy()
-        if path is not None and len(path):
+        if path is not None and len(path) and not rereading:
             budget = float(speed_mps(world.cost_at(*pos))[()]) * dt
             pos, reached, path, moved = _advance(pos, path, budget)
             distance += moved
@@ -272,7 +291,7 @@ def drive(
         track.append(pos.copy())
         if on_tick is not None:
             on_tick(t, pos)
-    return _result(mode, False, t, distance, replans, track, visited, events)
+    return _result(mode, False, t, distance, replans, track, visited, events, rereads)
 
 
 def true_cost_to_go(
@@ -287,9 +306,17 @@ def true_cost_to_go(
     return cost_to_go(weight, goal_cell, resolution=pmap.resolution)
 
 
-def _result(mode, finished, t, distance, replans, track, visited, events) -> RunResult:
+def _result(mode, finished, t, distance, replans, track, visited, events, rereads) -> RunResult:
     return RunResult(
-        mode, finished, t, distance, replans, np.array(track), np.array(visited, np.int64), events
+        mode,
+        finished,
+        t,
+        distance,
+        replans,
+        np.array(track),
+        np.array(visited, np.int64),
+        events,
+        rereads,
     )
 
 
@@ -347,6 +374,15 @@ def _blocked(pmap: PlanningMap, points: NDArray[np.float64]) -> bool:
     """True if the map now says one of these points (x, y) is impassable."""
     cells = np.array([pmap.cell_of(x, y) for x, y in points], np.int64).reshape(-1, 2)
     return bool(pmap.blocked_at(cells[:, 0] * pmap.shape[1] + cells[:, 1]).any())
+
+
+def _in_doubt(pmap: PlanningMap, points: NDArray[np.float64]) -> bool:
+    """True if every cell among these points (x, y) that the map says is impassable is
+    blocked in doubt (`PlanningMap.in_doubt_at`)."""
+    cells = np.array([pmap.cell_of(x, y) for x, y in points], np.int64).reshape(-1, 2)
+    flat = cells[:, 0] * pmap.shape[1] + cells[:, 1]
+    blocked = pmap.blocked_at(flat)
+    return bool(blocked.any() and pmap.in_doubt_at(flat[blocked]).all())
 
 
 def _advance(

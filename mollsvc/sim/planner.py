@@ -188,6 +188,15 @@ class PlanningMap:
         """`blocked` of flat planning-cell indices (i · cols + j)."""
         return self._odds(flat) > self.recheck_odds
 
+    def in_doubt_at(self, flat: NDArray[np.int64]) -> NDArray[np.bool_]:
+        """Of flat planning-cell indices: blocked by no more than one lethal reading's worth
+        of evidence, all told (log-odds in (recheck_odds, lethal_hit]), and not by the
+        operator — a block that one more passable reading may lift (the oracle's, or a
+        prior sure of open ground: the next one; perception alone: the next three)."""
+        odds = self._odds(flat)
+        told = self.told.reshape(-1)[flat]
+        return (odds > self.recheck_odds) & (odds <= self.lethal_hit) & ~told
+
     def _odds(self, flat: NDArray[np.int64] | None = None) -> NDArray[np.float32]:
         """Log-odds of impassable (nats): the readings', plus the confident prior's where
         weighed (seen, not told); of flat cell indices, or (rows, cols) of every cell."""
