@@ -906,8 +906,9 @@ def add_experiment_commands(
         "--reread",
         type=float,
         default=DriveParams().reread_s,
-        help="how long (s) the vehicle stands to read again a cell ahead that one lethal "
-        "reading's worth of evidence blocks, before it plans round it (0: never)",
+        help="how long (s) the vehicle keeps its path, up to the cell before, to read again "
+        "a cell ahead that one lethal reading's worth of evidence blocks, before it plans "
+        "round it (0: never)",
     )
     p.add_argument(
         "--patch-radius",

@@ -539,12 +539,20 @@ def test_a_misread_blocking_a_one_cell_gap_is_read_again_before_a_detour(monkeyp
     along = 75.0 - DriveParams().goal_radius_m  # 30 cells north, to within the goal radius
     assert straight.rereads == 0 and straight.distance_m == pytest.approx(along, abs=1.0)
     for mode in ("perception", "oracle"):
-        stood = runs[mode, 1.0]
-        assert stood.rereads == 1 and stood.interventions == 0
-        assert stood.distance_m == pytest.approx(straight.distance_m, abs=1e-6)
-        # one passable reading lifts the oracle's block, three perception's: ticks of 0.2 s
-        assert stood.time_s - straight.time_s == pytest.approx(0.2 if mode == "oracle" else 0.6)
+        reread = runs[mode, 1.0]
+        assert reread.rereads == 1 and reread.interventions == 0
+        assert reread.distance_m == pytest.approx(straight.distance_m, abs=1e-6)
+        # it drove on while it read the gap again (one passable reading lifts the oracle's
+        # block, three perception's): no time lost
+        assert reread.time_s == pytest.approx(straight.time_s)
         detoured = runs[mode, 0.0]
         # without: it turns for the end of the wall (here it stays in range, reads the gap
         # again and comes back: 2–4 m more; out of range it would not come back)
         assert detoured.rereads == 0 and detoured.distance_m > straight.distance_m + 1.0
+    # a gap closed for real is confirmed by the next reading and driven round, never into
+    classes[30, 30] = 1
+    closed = world_from_classes(grid, classes, ["ground", "building"])
+    for mode in ("perception", "oracle"):
+        result = drive(closed, start, goal, mode, perception=PERFECT)
+        assert result.finished and result.interventions == 0
+        assert result.distance_m > 2 * 28 * 2.5  # round the western end of the wall

@@ -12,10 +12,12 @@ the true cost map as a confident prior everywhere (the limit of what any prior c
 Vehicle model: speed = `mollsvc.costs.speed_mps` of the true cost of the cell it is in;
 it follows the planned path through planning-cell centres. Re-plans every `replan_s` and
 whenever its map says the next part of the path became impassable — unless no more than
-one lethal reading's worth of evidence blocks it (`PlanningMap.in_doubt_at`): then the
-vehicle first stands for up to `reread_s` and reads the cell again (a misread at the edge
-of the sensor's range, in a passage one cell wide, had sent it — the oracle too — on a
-detour of a kilometre). A re-plan keeps the
+one lethal reading's worth of evidence blocks it (`PlanningMap.in_doubt_at`): then, for up
+to `reread_s`, it keeps its path, driving on no further than the centre before the
+blocked cell, while perception reads the cell again (a misread at the edge of the
+sensor's range, in a passage one cell wide, had sent it — the oracle too — on a detour of
+a kilometre; standing still instead cost perception alone a fifth of a second at every
+obstacle it came upon). A re-plan keeps the
 path it follows unless that path now costs more than (1 + `replan_hysteresis`) × the new
 plan (both on the map now): a map that changes a little every pull (a learning
 prior) then does not turn the vehicle back and forth between two near-equal routes.
@@ -73,9 +75,10 @@ class DriveParams:
     planning_resolution_m: planning cell size (a whole number of scene cells);
     default_cost: assumed where nothing is known; objective, risk_z, prior_cap (default:
     a predicted obstacle weighs as the costliest passable reading, `BLOCKED_ABOVE`),
-    recheck_odds: the planner's (`PlanningMap`); reread_s: how long the vehicle stands to
-    read again a cell ahead that one lethal reading's worth of evidence blocks, before it
-    plans round it (0: never); goal_radius_m; stuck_s; guide_radius_m; max_time_s."""
+    recheck_odds: the planner's (`PlanningMap`); reread_s: how long the vehicle keeps its
+    path, up to the cell before, while it reads again a cell ahead that one lethal
+    reading's worth of evidence blocks, before it plans round it (0: never);
+    goal_radius_m; stuck_s; guide_radius_m; max_time_s."""
 
     tick_hz: float = 5.0
     push_range_m: float = 12.0
@@ -127,7 +130,7 @@ class RunResult:
     """The interventions in order: {"t_s", "kind" ("lethal" | "stuck"), "at": [x, y] where
     the vehicle was, "to": [x, y] where the operator put it} (metres, scene CRS)."""
     rereads: int = 0
-    """How often the vehicle stood to read again a cell ahead blocked in doubt."""
+    """How often the vehicle kept its path to read again a cell ahead blocked in doubt."""
 
     @property
     def interventions(self) -> int:
@@ -215,7 +218,7 @@ def drive(
     step = float(plan_weight(np.array(COST_MIN), pmap.objective, pmap.blocked_above))
     best_dist, best_pose, best_t = remaining[pmap.cell_of(*pos)], pos.copy(), 0.0
     planned_version = -1
-    doubt_since: float | None = None  # since when a block in doubt has held the vehicle
+    doubt_since: float | None = None  # since when a block in doubt has kept the path
     rereads = 0
     events: list[dict] = []
     while t < params.max_time_s:
@@ -240,7 +243,7 @@ def drive(
                     next_far = t + params.far_every_s - 1e-9
                 pmap.set_prior(client.prior(pos[0], pos[1], params.patch_radius_m))
                 next_prior = t + params.prior_every_s
-        # plan (or stand and read again a cell ahead blocked in doubt)
+        # plan (or keep the path and read again a cell ahead blocked in doubt)
         blocked_ahead = path is not None and _blocked(pmap, path[:8])
         rereading = False
         if blocked_ahead and params.reread_s > 0 and _in_doubt(pmap, path[:8]):
@@ -267,9 +270,12 @@ def drive(
             next_plan = t + params.replan_s
         # move
         safe = pos.copy()
-        if path is not None and len(path) and not rereading:
+        if path is not None and len(path):
             budget = float(speed_mps(world.cost_at(*pos))[()]) * dt
-            pos, reached, path, moved = _advance(pos, path, budget)
+            # re-reading: on up to the centre before the first cell blocked, not into it
+            free = _first_blocked(pmap, path[:8]) if rereading else len(path)
+            pos, reached, left, moved = _advance(pos, path[:free], budget)
+            path = np.vstack([left, path[free:]])
             distance += moved
             visited.extend(pmap.cell_of(x, y) for x, y in reached)
         tick += 1
@@ -374,6 +380,14 @@ def _blocked(pmap: PlanningMap, points: NDArray[np.float64]) -> bool:
     """True if the map now says one of these points (x, y) is impassable."""
     cells = np.array([pmap.cell_of(x, y) for x, y in points], np.int64).reshape(-1, 2)
     return bool(pmap.blocked_at(cells[:, 0] * pmap.shape[1] + cells[:, 1]).any())
+
+
+def _first_blocked(pmap: PlanningMap, points: NDArray[np.float64]) -> int:
+    """The index of the first of these points (x, y) the map says is impassable (their
+    number if none)."""
+    cells = np.array([pmap.cell_of(x, y) for x, y in points], np.int64).reshape(-1, 2)
+    blocked = pmap.blocked_at(cells[:, 0] * pmap.shape[1] + cells[:, 1])
+    return int(np.argmax(blocked)) if blocked.any() else len(points)
 
 
 def _in_doubt(pmap: PlanningMap, points: NDArray[np.float64]) -> bool:
