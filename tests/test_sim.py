@@ -512,14 +512,20 @@ def test_a_misread_blocking_a_one_cell_gap_is_read_again_before_a_detour(monkeyp
     classes[30, 30] = 0  # … and through its gap
     world = world_from_classes(grid, classes, ["ground", "building"])
     gap = grid.rowcol_to_xy(np.array([30]), np.array([30]))
-    misread = {"done": False}
+    misread = {"done": False, "again_after": None, "seen": 0}
 
     class MisreadOnce(Sensor):
+        """Misreads the gap the first time it is in range (and, with `again_after` set, the
+        tick that many ticks later)."""
+
         def sense(self, x, y, rng):
             rows = super().sense(x, y, rng)
             at_gap = (rows[:, 0] == gap[0][0]) & (rows[:, 1] == gap[1][0])
-            if at_gap.any() and not misread["done"]:
-                rows[at_gap, 2], misread["done"] = COST_MAX, True
+            if at_gap.any():
+                again = misread["seen"] == misread["again_after"]
+                if not misread["done"] or again:
+                    rows[at_gap, 2], misread["done"] = COST_MAX, True
+                misread["seen"] += 1
             return rows
 
     pmap = PlanningMap(world.grid, 1)
@@ -549,6 +555,13 @@ def test_a_misread_blocking_a_one_cell_gap_is_read_again_before_a_detour(monkeyp
         # without: it turns for the end of the wall (here it stays in range, reads the gap
         # again and comes back: 2–4 m more; out of range it would not come back)
         assert detoured.rereads == 0 and detoured.distance_m > straight.distance_m + 1.0
+    # a second misread, after the first was read again and lifted, is read again too
+    # (perception alone: three passable readings lift the first; the second comes 1.2 s
+    # after it, later than `reread_s` after the first block began)
+    misread.update(done=False, seen=0, again_after=6)
+    twice = drive(world, start, goal, "perception", perception=PERFECT)
+    assert misread["seen"] > 6 and twice.rereads == 2
+    assert twice.distance_m == pytest.approx(straight.distance_m, abs=1e-6)
     # a gap closed for real is confirmed by the next reading and driven round, never into
     classes[30, 30] = 1
     closed = world_from_classes(grid, classes, ["ground", "building"])

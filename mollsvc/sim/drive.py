@@ -246,13 +246,13 @@ def drive(
         # plan (or keep the path and read again a cell ahead blocked in doubt)
         blocked_ahead = path is not None and _blocked(pmap, path[:8])
         rereading = False
-        if blocked_ahead and params.reread_s > 0 and _in_doubt(pmap, path[:8]):
+        if not blocked_ahead:
+            doubt_since = None  # (a block read again and lifted: the next one is new)
+        elif params.reread_s > 0 and _in_doubt(pmap, path[:8]):
             if doubt_since is None:
                 doubt_since, rereads = t, rereads + 1
             rereading = t - doubt_since < params.reread_s
-        if rereading:
-            pass
-        elif path is None or t >= next_plan or blocked_ahead:
+        if not rereading and (path is None or t >= next_plan or blocked_ahead):
             doubt_since = None
             if pmap.version != planned_version or path is None or blocked_ahead:
                 here = pmap.cell_of(*pos)
