@@ -182,7 +182,12 @@ def test_alignment_searches_wider_when_the_best_shift_is_on_the_border(tmp_path)
     assert report["imposed_on_cells_m"] == [0.0, 10.0]  # beyond the default ±6 m grid
     assert report["searched_extents_m"] == [6.0, 12.5]  # on its border: searched again
     assert report["grid"]["extent_m"] == 12.5
-    np.testing.assert_allclose(report["best_offset_m"], [0.0, 10.0], atol=1.0)  # found there
+    # found there: beyond the first grid's border, at the imposed shift up to the labels'
+    # own offset from the imagery, which this drive (no control) does not measure — the
+    # control drives on this scene found it at up to 1.44 m per axis (README, Alignment)
+    best = np.array(report["best_offset_m"])
+    assert best[1] > 6.0 + report["grid"]["step_m"]
+    np.testing.assert_allclose(best, [0.0, 10.0], atol=1.5)
 
 
 def test_feature_selection_experiment_compares_full_and_ard_subset(tmp_path, capsys):
