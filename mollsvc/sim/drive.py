@@ -244,11 +244,13 @@ def drive(
                 pmap.set_prior(client.prior(pos[0], pos[1], params.patch_radius_m))
                 next_prior = t + params.prior_every_s
         # plan (or keep the path and read again a cell ahead blocked in doubt)
-        blocked_ahead = path is not None and _blocked(pmap, path[:8])
+        ahead = _flat_cells(pmap, path[:8] if path is not None else np.empty((0, 2)))
+        blocked = pmap.blocked_at(ahead)
+        blocked_ahead = bool(blocked.any())
         rereading = False
         if not blocked_ahead:
             doubt_since = None  # (a block read again and lifted: the next one is new)
-        elif params.reread_s > 0 and _in_doubt(pmap, path[:8]):
+        elif params.reread_s > 0 and pmap.in_doubt_at(ahead[blocked]).all():
             if doubt_since is None:
                 doubt_since, rereads = t, rereads + 1
             rereading = t - doubt_since < params.reread_s
@@ -273,7 +275,7 @@ def drive(
         if path is not None and len(path):
             budget = float(speed_mps(world.cost_at(*pos))[()]) * dt
             # re-reading: on up to the centre before the first cell blocked, not into it
-            free = _first_blocked(pmap, path[:8]) if rereading else len(path)
+            free = int(np.argmax(blocked)) if rereading else len(path)
             pos, reached, left, moved = _advance(pos, path[:free], budget)
             path = np.vstack([left, path[free:]])
             distance += moved
@@ -376,27 +378,10 @@ def _keep(
     )
 
 
-def _blocked(pmap: PlanningMap, points: NDArray[np.float64]) -> bool:
-    """True if the map now says one of these points (x, y) is impassable."""
+def _flat_cells(pmap: PlanningMap, points: NDArray[np.float64]) -> NDArray[np.int64]:
+    """The flat planning-cell indices (i · cols + j) of points (n, 2) x, y."""
     cells = np.array([pmap.cell_of(x, y) for x, y in points], np.int64).reshape(-1, 2)
-    return bool(pmap.blocked_at(cells[:, 0] * pmap.shape[1] + cells[:, 1]).any())
-
-
-def _first_blocked(pmap: PlanningMap, points: NDArray[np.float64]) -> int:
-    """The index of the first of these points (x, y) the map says is impassable (their
-    number if none)."""
-    cells = np.array([pmap.cell_of(x, y) for x, y in points], np.int64).reshape(-1, 2)
-    blocked = pmap.blocked_at(cells[:, 0] * pmap.shape[1] + cells[:, 1])
-    return int(np.argmax(blocked)) if blocked.any() else len(points)
-
-
-def _in_doubt(pmap: PlanningMap, points: NDArray[np.float64]) -> bool:
-    """True if every cell among these points (x, y) that the map says is impassable is
-    blocked in doubt (`PlanningMap.in_doubt_at`)."""
-    cells = np.array([pmap.cell_of(x, y) for x, y in points], np.int64).reshape(-1, 2)
-    flat = cells[:, 0] * pmap.shape[1] + cells[:, 1]
-    blocked = pmap.blocked_at(flat)
-    return bool(blocked.any() and pmap.in_doubt_at(flat[blocked]).all())
+    return cells[:, 0] * pmap.shape[1] + cells[:, 1]
 
 
 def _advance(
