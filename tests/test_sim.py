@@ -10,10 +10,11 @@ import pytest
 from mollsvc.planning import cost_to_go, least_cost_path, path_cost
 from mollsvc.service.missions import MissionService
 from mollsvc.service.scenes import register_sample_scene
-from mollsvc.sim.courses import DRIVABLE_MAX_COST, draw_courses
-from mollsvc.sim.drive import DriveParams, drive
+from mollsvc.sim.courses import DRIVABLE_MAX_COST, Course, draw_courses
+from mollsvc.sim.drive import DriveParams, RunResult, drive
 from mollsvc.sim.perception import Perception, Sensor
 from mollsvc.sim.planner import PlanningMap, PriorPatch, block_max, plan_weight
+from mollsvc.sim.table1 import format_table, summary
 from mollsvc.sim.transport import InProcessClient
 from mollsvc.sim.world import LETHAL_COST, load_classes, sample_world
 from tests.api_helpers import truth_cost
@@ -569,3 +570,34 @@ def test_a_misread_blocking_a_one_cell_gap_is_read_again_before_a_detour(monkeyp
         result = drive(closed, start, goal, mode, perception=PERFECT)
         assert result.finished and result.interventions == 0
         assert result.distance_m > 2 * 28 * 2.5  # round the western end of the wall
+
+
+def test_table1_summary_gives_medians_totals_and_the_share_of_the_oracles_gain_in_each():
+    """Medians and totals over courses, MOLL's share of the oracle's gain in each, and the
+    courses MOLL drove faster than perception only, against the arithmetic by hand."""
+    times = {  # per course: perception, moll, oracle (s); course 2 is a long one
+        "perception": [100.0, 200.0, 900.0],
+        "moll": [90.0, 210.0, 300.0],
+        "oracle": [80.0, 150.0, 250.0],
+    }
+    empty = np.zeros((0, 2))
+    results = {
+        i: {
+            m: RunResult(m, True, t[i], 2.0 * t[i], 0, track=empty, visited=empty.astype(np.int64))
+            for m, t in times.items()
+        }
+        for i in range(3)
+    }
+    courses = [Course(i, (0.0, 0.0), (100.0, 0.0)) for i in range(3)]
+    report = summary(results, courses)
+    med, total = report["median"], report["total"]
+    assert [med[m]["time_s"] for m in times] == [200.0, 210.0, 150.0]
+    assert [total[m]["time_s"] for m in times] == [1200.0, 600.0, 480.0]
+    assert total["moll"]["distance_m"] == 1200.0
+    assert med["moll"]["share_of_oracle_gain"] == pytest.approx((200 - 210) / (200 - 150))
+    assert total["moll"]["share_of_oracle_gain"] == pytest.approx((1200 - 600) / (1200 - 480))
+    assert total["moll"]["time_change"] == pytest.approx(600 / 1200 - 1)
+    assert med["moll"]["courses_faster_than_perception"] == 2
+    printed = format_table(report)
+    assert "time (s, total)" in printed and "share of the oracle's gain 83%" in printed
+    assert "faster on 2 of 3 courses" in printed

@@ -5,6 +5,10 @@ perception noise seed; MOLL learns from scratch on a fresh mission (no prior tra
 once per learner configuration (columns "moll" and "moll-<learner>"). Reported per course
 and as medians: time (s), distance (m), average speed (m/s), interventions, and each MOLL
 column's share of the oracle's time gain, (T_perception − T_moll) / (T_perception − T_oracle).
+Beside the medians, totals over the courses (an unfinished course counts the time it was
+driven, the run's limit) with the same share of their times, and how many courses each MOLL
+column drove faster than perception only: a median of ten chaotic drives, and so a ratio
+of two medians' differences, moves with a single course.
 """
 
 from __future__ import annotations
@@ -115,47 +119,68 @@ def summary(results: dict[int, dict[str, RunResult]], courses: list[Course]) -> 
             "interventions": int(sum(r.interventions for r in rs)),
             "finished": int(sum(r.finished for r in rs)),
         }
-    out = {"courses": per_course, "median": medians}
-    if {"perception", "oracle"} <= medians.keys():
-        med = medians
-        for m in moll_columns(list(medians)):
-            med[m]["share_of_oracle_gain"] = moll_share(
-                med["perception"]["time_s"], med[m]["time_s"], med["oracle"]["time_s"]
+    totals = {
+        m: {
+            "time_s": float(sum(results[c.index][m].time_s for c in courses)),
+            "distance_m": float(sum(results[c.index][m].distance_m for c in courses)),
+        }
+        for m in modes
+    }
+    out = {"courses": per_course, "median": medians, "total": totals}
+    if "perception" in medians:
+        for m in moll_columns(modes):
+            runs = [results[c.index] for c in courses]
+            medians[m]["courses_faster_than_perception"] = int(
+                sum(r[m].time_s < r["perception"].time_s for r in runs)
             )
-            for key in ("time_s", "distance_m"):
-                med[m][f"{key[:-2]}_change"] = med[m][key] / med["perception"][key] - 1.0
+    if {"perception", "oracle"} <= medians.keys():
+        for stats in (medians, totals):
+            for m in moll_columns(modes):
+                stats[m]["share_of_oracle_gain"] = moll_share(
+                    stats["perception"]["time_s"], stats[m]["time_s"], stats["oracle"]["time_s"]
+                )
+                for key in ("time_s", "distance_m"):
+                    stats[m][f"{key[:-2]}_change"] = stats[m][key] / stats["perception"][key] - 1.0
     return out
 
 
 def format_table(report: dict) -> str:
-    """The medians as a text table (time, distance, speed, interventions per mode)."""
-    med = report["median"]
+    """The medians as a text table (time, distance, speed, interventions per mode), the
+    total time, and each MOLL column's change against perception only in the median and
+    in total."""
+    med, total = report["median"], report["total"]
     modes = list(med)
     head = f"{'':<22}" + "".join(f"{m:>14}" for m in modes)
     lines = [head]
-    for key, label, fmt in (
-        ("time_s", "time (s, median)", "{:14.1f}"),
-        ("distance_m", "distance (m, median)", "{:14.1f}"),
-        ("speed_mps", "speed (m/s, median)", "{:14.2f}"),
-        ("interventions", "interventions (total)", "{:14d}"),
-        ("finished", "finished", "{:14d}"),
-    ):
-        lines.append(f"{label:<22}" + "".join(fmt.format(med[m][key]) for m in modes))
+    rows = [(med, "time_s", "time (s, median)", "{:14.1f}")]
+    rows += [(med, "distance_m", "distance (m, median)", "{:14.1f}")]
+    rows += [(med, "speed_mps", "speed (m/s, median)", "{:14.2f}")]
+    rows += [(med, "interventions", "interventions (total)", "{:14d}")]
+    rows += [(med, "finished", "finished", "{:14d}")]
+    rows += [(total, "time_s", "time (s, total)", "{:14.1f}")]
+    for stats, key, label, fmt in rows:
+        lines.append(f"{label:<22}" + "".join(fmt.format(stats[m][key]) for m in modes))
     if {"perception", "oracle"} <= med.keys():
-        oracle = med["oracle"]["time_s"] / med["perception"]["time_s"] - 1.0
-        lines.append(f"time vs perception-only: oracle {oracle:+.0%}")
+        oracle = [s["oracle"]["time_s"] / s["perception"]["time_s"] - 1.0 for s in (med, total)]
+        lines.append(f"time vs perception-only: oracle {oracle[0]:+.0%} (total {oracle[1]:+.0%})")
         for m in moll_columns(modes):
-            share = med[m]["share_of_oracle_gain"]
             lines.append(
                 f"  {m}: time {med[m]['time_change']:+.0%}, distance "
-                f"{med[m]['distance_change']:+.0%}; "
-                + (
-                    f"share of the oracle's gain {share:.0%}"
-                    if share is not None
-                    else f"the oracle gains < {MIN_ORACLE_GAIN:.0%} here: no share"
-                )
+                f"{med[m]['distance_change']:+.0%}; {_share_text(med[m])}; faster on "
+                f"{med[m]['courses_faster_than_perception']} of {len(report['courses'])} courses"
+            )
+            lines.append(
+                f"  {'':<{len(m)}}  total: time {total[m]['time_change']:+.0%}, distance "
+                f"{total[m]['distance_change']:+.0%}; {_share_text(total[m])}"
             )
     return "\n".join(lines)
+
+
+def _share_text(stats: dict) -> str:
+    share = stats["share_of_oracle_gain"]
+    if share is None:
+        return f"the oracle gains < {MIN_ORACLE_GAIN:.0%} here: no share"
+    return f"share of the oracle's gain {share:.0%}"
 
 
 def write_report(report: dict, folder: Path) -> Path:
