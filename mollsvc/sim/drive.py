@@ -26,10 +26,12 @@ Interventions (counted, the run continues):
 - entering a lethal cell (true cost ≥ LETHAL_COST): the operator moves the vehicle back
   to its last safe pose (where it was at the start of that tick) and marks the cell;
 - no progress — the least cost to the goal on the true map, under the planner's objective
-  (`true_cost_to_go`: a detour the true map makes worth it is progress), not improved by
-  that of 1 m of road for `stuck_s` seconds — the operator moves the vehicle back to the
-  pose of its best progress and shows it the true costs within `guide_radius_m`. (With a
-  perfect map and perception the vehicle makes progress with every step it drives.)
+  (the cost to go on `true_weight`: a detour the true map makes worth it is progress), not
+  improved by that of 1 m of road for `stuck_s` seconds — the operator moves the vehicle
+  back to the pose of its best progress and shows it the true costs within
+  `guide_radius_m`. (With a perfect map and perception the vehicle makes progress with
+  every step it drives.) The event says why (`mollsvc.sim.explain`): what the map, as it
+  was then, got wrong on the true best way from that pose.
 A run that has not reached the goal after `max_time_s` ends unfinished.
 """
 
@@ -45,6 +47,7 @@ from numpy.typing import NDArray
 
 from mollsvc.costs import COST_MIN, speed_mps
 from mollsvc.planning import cost_to_go, path_cost
+from mollsvc.sim.explain import explain_no_progress
 from mollsvc.sim.perception import Perception, Sensor
 from mollsvc.sim.planner import BLOCKED_ABOVE, PlanningMap, PriorPatch, block_max, plan_weight
 from mollsvc.sim.world import LETHAL_COST, World
@@ -128,7 +131,8 @@ class RunResult:
     """Planning cells (n, 2) whose centres the vehicle passed, in order, from the start's."""
     events: list[dict] = field(default_factory=list, repr=False)
     """The interventions in order: {"t_s", "kind" ("lethal" | "stuck"), "at": [x, y] where
-    the vehicle was, "to": [x, y] where the operator put it} (metres, scene CRS)."""
+    the vehicle was, "to": [x, y] where the operator put it} (metres, scene CRS); a
+    "stuck" one also "explained" (`mollsvc.sim.explain.explain_no_progress`)."""
     rereads: int = 0
     """How often the vehicle kept its path to read again a cell ahead blocked in doubt."""
 
@@ -214,7 +218,8 @@ def drive(
     next_plan, next_prior, next_push, next_far = 0.0, 0.0, 0.0, 0.0
     far_step = params.far_step(world.grid.resolution)
     unsent: list[NDArray[np.float64]] = []
-    remaining = true_cost_to_go(world, pmap, goal_cell)
+    truth = true_weight(world, pmap)
+    remaining = cost_to_go(truth, goal_cell, resolution=pmap.resolution)
     step = float(plan_weight(np.array(COST_MIN), pmap.objective, pmap.blocked_above))
     best_dist, best_pose, best_t = remaining[pmap.cell_of(*pos)], pos.copy(), 0.0
     planned_version = -1
@@ -292,7 +297,8 @@ def drive(
         if d < best_dist - step:  # 1 m of road closer
             best_dist, best_pose, best_t = d, pos.copy(), t
         elif t - best_t >= params.stuck_s:
-            events.append(_event(t, "stuck", pos, best_pose))
+            why = explain_no_progress(pmap, truth, pmap.cell_of(*best_pose), goal_cell)
+            events.append(_event(t, "stuck", pos, best_pose) | {"explained": why})
             pos, path, best_t = best_pose.copy(), None, t
             track.append(np.full(2, np.nan))
             pmap.reveal(world.cost, pos[0], pos[1], params.guide_radius_m)
@@ -302,16 +308,13 @@ def drive(
     return _result(mode, False, t, distance, replans, track, visited, events, rereads)
 
 
-def true_cost_to_go(
-    world: World, pmap: PlanningMap, goal_cell: tuple[int, int]
-) -> NDArray[np.float64]:
-    """The least cost from each planning cell to the goal on the true map under the
-    planner's objective (cost × metres, or seconds), through passable cells; inf where
-    the goal cannot be reached."""
+def true_weight(world: World, pmap: PlanningMap) -> NDArray[np.float64]:
+    """(rows, cols) the true planning weight per metre of each planning cell under the
+    planner's objective; inf where lethal."""
     true_cost = block_max(world.cost, pmap.factor, LETHAL_COST)
     weight = plan_weight(true_cost, pmap.objective, pmap.blocked_above)
     weight[true_cost >= LETHAL_COST] = np.inf
-    return cost_to_go(weight, goal_cell, resolution=pmap.resolution)
+    return weight
 
 
 def _result(mode, finished, t, distance, replans, track, visited, events, rereads) -> RunResult:

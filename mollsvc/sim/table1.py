@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 from mollsvc.plots import png_figure
 from mollsvc.sim.courses import Course
 from mollsvc.sim.drive import MODES, DriveParams, PriorClient, RunResult, drive
+from mollsvc.sim.explain import SOURCES
 from mollsvc.sim.perception import Perception
 from mollsvc.sim.world import World
 
@@ -118,6 +119,7 @@ def summary(results: dict[int, dict[str, RunResult]], courses: list[Course]) -> 
             "speed_mps": float(np.median([r.speed_mps for r in rs])),
             "interventions": int(sum(r.interventions for r in rs)),
             "finished": int(sum(r.finished for r in rs)),
+            "no_progress_by_cause": no_progress_causes(rs),
         }
     totals = {
         m: {
@@ -142,6 +144,22 @@ def summary(results: dict[int, dict[str, RunResult]], courses: list[Course]) -> 
                 for key in ("time_s", "distance_m"):
                     stats[m][f"{key[:-2]}_change"] = stats[m][key] / stats["perception"][key] - 1.0
     return out
+
+
+def no_progress_causes(runs: list[RunResult]) -> dict[str, int]:
+    """The no-progress interventions of runs counted by what their map got most wrong on
+    the true best way (`mollsvc.sim.explain`: the source of the worst overpriced cell; "none"
+    where no cell of it was overpriced; "unreachable" where the true map has no way)."""
+    causes = dict.fromkeys((*SOURCES, "none", "unreachable"), 0)
+    for run in runs:
+        for event in run.events:
+            if event["kind"] == "stuck":
+                why = event["explained"]
+                if why.get("true_way", True) is None:
+                    causes["unreachable"] += 1
+                else:
+                    causes[why["worst"][0]["source"] if why["worst"] else "none"] += 1
+    return {k: n for k, n in causes.items() if n}
 
 
 def format_table(report: dict) -> str:
@@ -173,6 +191,10 @@ def format_table(report: dict) -> str:
                 f"  {'':<{len(m)}}  total: time {total[m]['time_change']:+.0%}, distance "
                 f"{total[m]['distance_change']:+.0%}; {_share_text(total[m])}"
             )
+    for m in modes:
+        if causes := med[m].get("no_progress_by_cause"):
+            said = ", ".join(f"{k} {n}" for k, n in causes.items())
+            lines.append(f"{m}: no progress; the belief most wrong on the true way: {said}")
     return "\n".join(lines)
 
 
