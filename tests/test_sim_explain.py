@@ -14,7 +14,7 @@ from mollsvc.sim.drive import DriveParams, drive, true_weight
 from mollsvc.sim.explain import OVERPRICED, explain_no_progress
 from mollsvc.sim.perception import Perception
 from mollsvc.sim.planner import PlanningMap, PriorPatch
-from mollsvc.sim.table1 import no_progress_causes
+from mollsvc.sim.table1 import no_progress_cause, no_progress_causes
 from mollsvc.sim.world import world_from_classes
 from tiles.grid import GridSpec
 
@@ -66,8 +66,9 @@ def test_the_explanation_prices_both_ways_on_both_maps_and_names_the_wrong_cells
     assert why["own_plan_m"] > 2 * 28 * 2.5
     assert why["own_plan_believed_cost"] < why["true_way_believed_cost"]
     assert why["own_plan_cost"] > why["true_way_cost"]
-    # the one overpriced cell is the gap, the prediction's
+    # the one overpriced cell is the gap, the prediction's; the own plan is priced right
     assert why["overpriced_cells"] == 1 and len(why["worst"]) == 1
+    assert why["underpriced_cells"] == 0 and why["worst_underpriced"] == []
     assert why["overpriced_by_source"] == {"told": 0, "perceived": 0, "prior": 1, "default": 0}
     gap = pmap.centre(np.array([[30, 30]]))[0]
     worst = why["worst"][0]
@@ -109,4 +110,45 @@ def test_a_drive_made_to_detour_by_a_wrong_prior_reports_why_at_each_interventio
     # perception alone drives straight through the gap: no intervention, nothing to explain
     alone = drive(world, start, goal, "perception", perception=PERFECT, params=params)
     assert alone.finished and alone.events == []
-    assert no_progress_causes([result, alone]) == {"prior": result.stuck_events}
+    assert no_progress_causes([result, alone]) == {"overpriced-prior": result.stuck_events}
+
+
+def test_a_plan_into_a_dead_end_is_explained_by_the_default_cost_underpricing_it(walled):
+    """The wall closed at the gap, the map knowing nothing: the true way goes round the
+    wall's western end, the vehicle's own plan straight through the unseen wall, which the
+    default cost (48 per metre) prices far below its truth (lethal). Nothing on the true
+    way is overpriced (ground: 32 per metre, under twice the default), so the cause is the
+    own plan's underpriced cell: the wall, by default."""
+    world, classes = walled
+    classes = classes.copy()
+    classes[30, 30] = 1
+    world = world_from_classes(world.grid, classes, ["ground", "building"])
+    pmap = PlanningMap(world.grid, 1)
+    truth = true_weight(world, pmap)
+    here, goal = (45, 30), (15, 30)
+    why = explain_no_progress(pmap, truth, here, goal)
+    assert why["own_plan_m"] == pytest.approx(75.0)
+    assert why["own_plan_cost"] is None  # through a lethal cell
+    assert why["own_plan_believed_cost"] == pytest.approx(75.0 * 48.0)
+    assert why["true_way_believed_cost"] > why["own_plan_believed_cost"]
+    assert why["overpriced_cells"] == 0 and why["worst"] == []
+    # the own plan crosses the wall in one cell; all its other cells are ground at 48 > 32
+    assert why["underpriced_cells"] == 1
+    assert why["underpriced_by_source"] == {"told": 0, "perceived": 0, "prior": 0, "default": 1}
+    (cell,) = why["worst_underpriced"]
+    assert cell["at"] == pytest.approx(pmap.centre(np.array([[30, 30]]))[0])
+    assert cell["along_m"] == pytest.approx(15 * 2.5)
+    assert cell["believed"] == pytest.approx(48.0) and cell["true"] is None
+    assert cell["source"] == "default"
+    assert no_progress_cause(why) == "underpriced-default"
+    # read one cell of the wall, the plan crosses the next; read all, it goes round as
+    # the true way does: nothing left to explain
+    pmap.add_perception(np.array([30]), np.array([30]), np.array([COST_MAX]), np.array([1.0]))
+    assert no_progress_cause(explain_no_progress(pmap, truth, here, goal)) == "underpriced-default"
+    wall = np.arange(2, 60)
+    pmap.add_perception(
+        np.full(wall.size, 30), wall, np.full(wall.size, COST_MAX), np.ones(wall.size)
+    )
+    why = explain_no_progress(pmap, truth, here, goal)
+    assert why["own_plan_cost"] == pytest.approx(why["true_way_cost"])
+    assert no_progress_cause(why) == "none"

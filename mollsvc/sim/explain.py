@@ -2,11 +2,14 @@
 
 At a no-progress intervention the vehicle is put back where it made its best progress
 (`mollsvc.sim.drive`). From there the true map has a least-cost way to the goal that the
-vehicle did not take: its planning map prices some cells of that way above their truth —
-a lethal misread, a confident prediction of an obstacle, the default cost where the way is
-cheaper — so its own plan looks cheaper on the map. `explain_no_progress` compares the
-two plans on both maps and lists the cells of the true way whose belief is most
-overpriced, with what the belief came from:
+vehicle did not take, and its own plan looks cheaper on its map for one of two reasons, or
+both: its map prices cells of the true way above their truth (a lethal misread, a
+confident prediction of an obstacle, the default cost where the way is cheaper), or it
+prices cells of its own plan below their truth (the default cost over an unseen hedge: a
+dead end it has yet to find; a prediction of open ground where a wall stands).
+`explain_no_progress` compares the two plans on both maps and lists the most overpriced
+cells of the true way and the most underpriced of the own plan, with what each belief
+came from:
 
 - "told": the operator's word (an earlier intervention);
 - "perceived": perception's readings (blocked: their log-odds of impassable, with the
@@ -27,7 +30,8 @@ from mollsvc.planning import InvalidEndpoint, NoPath, least_cost_path, path_cost
 from mollsvc.sim.planner import PlanningMap
 
 OVERPRICED = 2.0
-"""A cell whose believed weight is above this × its true weight is overpriced."""
+"""A cell whose believed weight is above this × its true weight is overpriced; below its
+true weight ÷ this (or passable where the truth is lethal), underpriced."""
 
 SOURCES = ("told", "perceived", "prior", "default")
 
@@ -55,18 +59,22 @@ def explain_no_progress(
     the vehicle's own plan on `pmap`. JSON-ready:
 
     true_way_m, true_way_cost, true_way_believed_cost (None: the map blocks it),
-    own_plan_m, own_plan_cost, own_plan_believed_cost (None: no plan on the map),
-    overpriced_cells (on the true way, believed > OVERPRICED × truth or blocked),
-    overpriced_by_source (counts per `SOURCES`), and `worst`: the `top` overpriced cells
-    whose belief adds the most to the true way's cost — {at [x, y], along_m (from `here`),
-    believed (None: blocked), true, source}, costliest first. {"true_way": None} when the
-    goal cannot be reached on the true map."""
+    own_plan_m, own_plan_cost (None: through a lethal cell), own_plan_believed_cost (all
+    three None: no plan on the map); overpriced_cells (on the true way, believed >
+    OVERPRICED × truth or blocked), overpriced_by_source (counts per `SOURCES`) and
+    `worst`: the `top` overpriced cells whose belief adds the most to the true way's cost;
+    underpriced_cells (on the own plan, believed < truth ÷ OVERPRICED, or passable where
+    lethal), underpriced_by_source and `worst_underpriced`: the `top` whose belief takes
+    the most off the own plan's cost. Each listed cell: {at [x, y], along_m (from `here`),
+    believed (None: blocked), true (None: lethal), source}, largest error first.
+    {"true_way": None} when the goal cannot be reached on the true map."""
     res = pmap.resolution
     try:
         true_way = least_cost_path(true_weight, here, goal, resolution=res).cells
     except (InvalidEndpoint, NoPath):
         return {"true_way": None}
     believed = pmap.plan_cost()
+    sources = belief_sources(pmap)
     own = pmap.plan(here, goal)
     out = {
         "true_way_m": _length(true_way, res),
@@ -76,19 +84,43 @@ def explain_no_progress(
         "own_plan_cost": None if own is None else _cost(true_weight, own, res),
         "own_plan_believed_cost": None if own is None else _cost(believed, own, res),
     }
-    i, j = true_way[:, 0], true_way[:, 1]
-    b, t = believed[i, j], true_weight[i, j]
-    over = b > OVERPRICED * t
-    source = belief_sources(pmap)[i, j]
-    out["overpriced_cells"] = int(over.sum())
-    out["overpriced_by_source"] = {s: int((over & (source == s)).sum()) for s in SOURCES}
+    over = _wrong_cells(pmap, true_way, believed, true_weight, sources, top, over=True)
+    out |= {"overpriced_cells": over[0], "overpriced_by_source": over[1], "worst": over[2]}
+    under = (0, dict.fromkeys(SOURCES, 0), [])
+    if own is not None:
+        under = _wrong_cells(pmap, own, believed, true_weight, sources, top, over=False)
+    out |= {
+        "underpriced_cells": under[0],
+        "underpriced_by_source": under[1],
+        "worst_underpriced": under[2],
+    }
+    return out
+
+
+def _wrong_cells(
+    pmap: PlanningMap,
+    way: NDArray[np.int64],
+    believed: NDArray[np.float64],
+    truth: NDArray[np.float64],
+    sources: NDArray[np.str_],
+    top: int,
+    *,
+    over: bool,
+) -> tuple[int, dict[str, int], list[dict]]:
+    """The cells of `way` (n, 2) whose belief is over- (`over`) or underpriced: how many,
+    how many per source, and the `top` whose error weighs the most on the way's cost."""
+    i, j = way[:, 0], way[:, 1]
+    b, t, source = believed[i, j], truth[i, j], sources[i, j]
+    wrong = b > OVERPRICED * t if over else b * OVERPRICED < t  # inf against inf: not
     # each cell carries half of each step it ends (the path-cost convention)
-    steps = np.hypot(*np.diff(true_way, axis=0).T) * res
+    steps = np.hypot(*np.diff(way, axis=0).T) * pmap.resolution
     share = np.r_[steps, 0.0] / 2 + np.r_[0.0, steps] / 2
     along = np.r_[0.0, np.cumsum(steps)]
-    excess = np.where(np.isfinite(b), (b - t) * share, np.inf)
-    centres = pmap.centre(true_way)
-    out["worst"] = [
+    with np.errstate(invalid="ignore"):  # inf − inf where both block: not listed
+        error = b - t if over else t - b
+    weighed = np.where(np.isfinite(error), error * share, np.inf)
+    centres = pmap.centre(way)
+    listed = [
         {
             "at": [round(float(v), 2) for v in centres[k]],
             "along_m": round(float(along[k]), 1),
@@ -96,9 +128,10 @@ def explain_no_progress(
             "true": _number(t[k]),
             "source": str(source[k]),
         }
-        for k in [k for k in np.argsort(-excess, kind="stable") if over[k]][:top]
+        for k in [k for k in np.argsort(-weighed, kind="stable") if wrong[k]][:top]
     ]
-    return out
+    by_source = {s: int((wrong & (source == s)).sum()) for s in SOURCES}
+    return int(wrong.sum()), by_source, listed
 
 
 def _length(cells: NDArray[np.int64], resolution: float) -> float:

@@ -147,19 +147,31 @@ def summary(results: dict[int, dict[str, RunResult]], courses: list[Course]) -> 
 
 
 def no_progress_causes(runs: list[RunResult]) -> dict[str, int]:
-    """The no-progress interventions of runs counted by what their map got most wrong on
-    the true best way (`mollsvc.sim.explain`: the source of the worst overpriced cell; "none"
-    where no cell of it was overpriced; "unreachable" where the true map has no way)."""
-    causes = dict.fromkeys((*SOURCES, "none", "unreachable"), 0)
+    """The no-progress interventions of runs counted by what their map got most wrong
+    (`mollsvc.sim.explain`): "overpriced-<source>", the source of the worst overpriced cell
+    of the true best way; where none is, "underpriced-<source>", that of the worst
+    underpriced cell of the vehicle's own plan; "none" where neither; "unreachable" where
+    the true map has no way."""
+    causes: dict[str, int] = {}
     for run in runs:
         for event in run.events:
             if event["kind"] == "stuck":
-                why = event["explained"]
-                if why.get("true_way", True) is None:
-                    causes["unreachable"] += 1
-                else:
-                    causes[why["worst"][0]["source"] if why["worst"] else "none"] += 1
-    return {k: n for k, n in causes.items() if n}
+                cause = no_progress_cause(event["explained"])
+                causes[cause] = causes.get(cause, 0) + 1
+    order = [f"{side}-{s}" for side in ("overpriced", "underpriced") for s in SOURCES]
+    order += ["none", "unreachable"]
+    return {k: causes[k] for k in order if k in causes}
+
+
+def no_progress_cause(explained: dict) -> str:
+    """One no-progress intervention's cause (see `no_progress_causes`)."""
+    if explained.get("true_way", True) is None:
+        return "unreachable"
+    if explained["worst"]:
+        return f"overpriced-{explained['worst'][0]['source']}"
+    if explained["worst_underpriced"]:
+        return f"underpriced-{explained['worst_underpriced'][0]['source']}"
+    return "none"
 
 
 def format_table(report: dict) -> str:
@@ -194,7 +206,7 @@ def format_table(report: dict) -> str:
     for m in modes:
         if causes := med[m].get("no_progress_by_cause"):
             said = ", ".join(f"{k} {n}" for k, n in causes.items())
-            lines.append(f"{m}: no progress; the belief most wrong on the true way: {said}")
+            lines.append(f"{m}: no progress, the map's worst error: {said}")
     return "\n".join(lines)
 
 
