@@ -39,6 +39,12 @@ ELEVATION_OPTIONS = {
 }
 """A labelled scene's elevation inputs, by option (and input kind)."""
 
+ELEVATION_CONFIDENCE_SIGMA = 2.0
+"""The experiments' MOLL confidence threshold (σ_p, ln cost) on a scene of elevation only:
+on the LiDAR tiles trusting σ_p < 2 rather than the service's 1 drove `seed` as fast or
+faster in the median on five of six course sets, and in total on five (Table 1 in the
+README)."""
+
 
 def _scene(
     args: argparse.Namespace,
@@ -287,7 +293,7 @@ def _with_far_patch(params: DriveParams, args: argparse.Namespace) -> DriveParam
 def _cmd_table1(args: argparse.Namespace) -> int:
     from mollsvc.cli import UsageError
 
-    args.learner = scene_learner(args)
+    apply_scene_defaults(args)
     experiment_hyperparameters(args, args.learner)  # bad values fail here, before any driving
     if args.replan_hysteresis < 0 or not args.prior_cap > 0:
         raise UsageError("--replan-hysteresis must be ≥ 0 and --prior-cap > 0")
@@ -370,7 +376,7 @@ def _cmd_learning_curve(args: argparse.Namespace) -> int:
     from mollsvc.sim import learning_curve as lc
     from mollsvc.sim.world import DEFAULT_CLASS_COSTS
 
-    args.learner = scene_learner(args)
+    apply_scene_defaults(args)
     experiment_hyperparameters(args, args.learner)  # bad values fail here, before any driving
     service = _service(args)
     name, world, _ = _scene(args, service)
@@ -520,7 +526,7 @@ def _cmd_alignment(args: argparse.Namespace) -> int:
     """The imposed shift is judged against what the same search finds with none imposed
     (the control): real label rasters sit a fraction of a metre off their imagery, so the
     vehicle-frame truth is the imposed shift plus that inherent offset."""
-    args.learner = scene_learner(args)
+    apply_scene_defaults(args)
     experiment_hyperparameters(args, args.learner)  # bad values fail here, before any driving
     service = _service(args)
     name, imagery_world, _ = _scene(args, service)
@@ -718,14 +724,16 @@ def _noise_report(args: argparse.Namespace) -> dict:
     return {k: getattr(hyper, k) for k in keys}
 
 
-def scene_learner(args: argparse.Namespace) -> str:
-    """MOLL's learner for the experiment's scene: --learner if given, else the best
-    measured on its kind of input (Table 1 in the README) — `seed` on a scene of elevation
-    only (the LiDAR tiles), `experts` on imagery (the bundled scene included)."""
-    if args.learner:
-        return args.learner
+def apply_scene_defaults(args: argparse.Namespace) -> None:
+    """MOLL's learner and confidence where `args` does not give them, by the experiment's
+    kind of input — the best measured on it (Table 1 in the README): on a scene of
+    elevation only (the LiDAR tiles) `seed` trusting σ_p < ELEVATION_CONFIDENCE_SIGMA, on
+    imagery (the bundled scene included) `experts` with the service's confidence."""
     elevation_only = not args.image and any(getattr(args, k) for k in ELEVATION_OPTIONS)
-    return "seed" if elevation_only else "experts"
+    if not args.learner:
+        args.learner = "seed" if elevation_only else "experts"
+    if elevation_only and getattr(args, "confidence_sigma", None) is None:
+        args.confidence_sigma = ELEVATION_CONFIDENCE_SIGMA
 
 
 def _learner_option(p: argparse.ArgumentParser, seed_too: bool = True) -> None:
@@ -735,8 +743,8 @@ def _learner_option(p: argparse.ArgumentParser, seed_too: bool = True) -> None:
     p.add_argument(
         "--learner",
         choices=LEARNERS,
-        help="MOLL's learner (default by the scene, `scene_learner`: seed on elevation only, "
-        "experts on imagery)"
+        help="MOLL's learner (default by the scene, `apply_scene_defaults`: seed on elevation "
+        "only, experts on imagery)"
         + ("; the seed's linear model is always driven too, for comparison" if seed_too else ""),
     )
     p.add_argument(
@@ -758,7 +766,8 @@ def _learner_option(p: argparse.ArgumentParser, seed_too: bool = True) -> None:
     p.add_argument(
         "--confidence-sigma",
         type=float,
-        help="MOLL's prior is used where σ_p is below this (ln cost; default the service's, "
+        help="MOLL's prior is used where σ_p is below this (ln cost; default on a scene of "
+        f"elevation only {ELEVATION_CONFIDENCE_SIGMA:g}, else the service's, "
         f"{Hyperparameters().confidence_sigma:g})",
     )
     moll_learning_options(p)

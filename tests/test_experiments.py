@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
+from argparse import Namespace
 
 import numpy as np
 import pytest
 from PIL import Image
 
 from api.cli import main
+from mollsvc.cli_experiments import ELEVATION_CONFIDENCE_SIGMA, apply_scene_defaults
 from mollsvc.service.missions import MissionService
 
 
@@ -322,8 +324,12 @@ def test_table1_on_a_lidar_scene_of_elevation_only(tmp_path, capsys, shared_data
     report = json.loads((out / "table1.json").read_text())
     assert report["scene"] == "derived_0292_6833_dsm_2p5m"
     assert all(report["courses"][0][m]["finished"] for m in ("perception", "moll", "oracle"))
-    # on elevation alone MOLL drives the seed's linear learner by default (no second column)
+    # on elevation alone MOLL drives the seed's linear learner by default (no second column),
+    # trusting σ_p < 2, and the mission is created so
     assert report["learner"] == "seed" and set(report["median"]) == {"perception", "moll", "oracle"}
+    assert report["confidence_sigma"] == ELEVATION_CONFIDENCE_SIGMA == 2.0
+    store = MissionService.open(str(tmp_path / "data")).missions
+    assert [store.get(m).params["confidence_sigma"] for m in store.ids()] == [2.0]
     scene = MissionService.open(str(tmp_path / "data")).scenes.open(report["scene"])
     assert {"dsm", "dtm"} <= set(scene.layers) and "image" not in scene.layers
     with Image.open(out / "derived_0292_6833_dsm_2p5m-course-0.png") as image:
@@ -338,6 +344,26 @@ def test_table1_on_a_lidar_scene_of_elevation_only(tmp_path, capsys, shared_data
     assert "with [0.25, 0.5, 1.0, 2.0, 4.0, 8.0] height steps (m), not [1.0]" in (
         capsys.readouterr().err
     )
+
+
+def test_the_scene_sets_the_learner_and_confidence_only_where_not_given():
+    """Elevation only: `seed` trusting σ_p < 2; imagery (with or without elevation):
+    `experts` and the service's confidence (None: Hyperparameters' default); given
+    values stand."""
+
+    def defaults(**given):
+        args = Namespace(image=None, dem=None, dsm=None, dtm=None, learner=None)
+        args.confidence_sigma = None
+        vars(args).update(given)
+        apply_scene_defaults(args)
+        return args.learner, args.confidence_sigma
+
+    assert defaults(dsm="s.tif", dtm="t.tif") == ("seed", 2.0)
+    assert defaults(dem="d.tif") == ("seed", 2.0)
+    assert defaults(image="i.tif", dem="d.tif") == ("experts", None)
+    assert defaults(image="i.tif") == ("experts", None)
+    assert defaults(dsm="s.tif", learner="pooled", confidence_sigma=1.0) == ("pooled", 1.0)
+    assert defaults(image="i.tif", learner="seed", confidence_sigma=1.5) == ("seed", 1.5)
 
 
 def test_learning_curve_on_lidar_with_a_hand_trained_baseline_from_other_tiles(
