@@ -41,9 +41,9 @@ ELEVATION_OPTIONS = {
 
 ELEVATION_CONFIDENCE_SIGMA = 2.0
 """The experiments' MOLL confidence threshold (σ_p, ln cost) on a scene of elevation only:
-on the LiDAR tiles trusting σ_p < 2 rather than the service's 1 drove `seed` as fast or
-faster in the median on five of six course sets, and in total on five (Table 1 in the
-README)."""
+on the LiDAR tiles trusting σ_p < 2 rather than the service's 1 drove `seed` faster in
+total on five of six course sets and in the median on four, the other two within 1.5 %
+(Table 1 in the README)."""
 
 
 def _scene(
