@@ -39,11 +39,12 @@ ELEVATION_OPTIONS = {
 }
 """A labelled scene's elevation inputs, by option (and input kind)."""
 
-ELEVATION_CONFIDENCE_SIGMA = 2.0
+ELEVATION_CONFIDENCE_SIGMA = 5.0
 """The experiments' MOLL confidence threshold (σ_p, ln cost) on a scene of elevation only:
-on the LiDAR tiles trusting σ_p < 2 rather than the service's 1 drove `seed` faster in
-total on five of six course sets and in the median on four, the other two within 1.5 %
-(Table 1 in the README)."""
+on the LiDAR tiles trusting σ_p < 5 rather than the service's 1 drove `seed` faster on
+all six course sets measured, in the median and in total, with 11 interventions against
+24; of 1, 1.5, 2, 3 and 5 the fastest in total (Table 1 in the README). The planner
+weighs a prediction by its expected cost under σ_p, so a wide one makes its cell dearer."""
 
 
 def _scene(

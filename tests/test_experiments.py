@@ -325,11 +325,11 @@ def test_table1_on_a_lidar_scene_of_elevation_only(tmp_path, capsys, shared_data
     assert report["scene"] == "derived_0292_6833_dsm_2p5m"
     assert all(report["courses"][0][m]["finished"] for m in ("perception", "moll", "oracle"))
     # on elevation alone MOLL drives the seed's linear learner by default (no second column),
-    # trusting σ_p < 2, and the mission is created so
+    # trusting σ_p < 5, and the mission is created so
     assert report["learner"] == "seed" and set(report["median"]) == {"perception", "moll", "oracle"}
-    assert report["confidence_sigma"] == ELEVATION_CONFIDENCE_SIGMA == 2.0
+    assert report["confidence_sigma"] == ELEVATION_CONFIDENCE_SIGMA == 5.0
     store = MissionService.open(str(tmp_path / "data")).missions
-    assert [store.get(m).params["confidence_sigma"] for m in store.ids()] == [2.0]
+    assert [store.get(m).params["confidence_sigma"] for m in store.ids()] == [5.0]
     scene = MissionService.open(str(tmp_path / "data")).scenes.open(report["scene"])
     assert {"dsm", "dtm"} <= set(scene.layers) and "image" not in scene.layers
     with Image.open(out / "derived_0292_6833_dsm_2p5m-course-0.png") as image:
@@ -347,7 +347,7 @@ def test_table1_on_a_lidar_scene_of_elevation_only(tmp_path, capsys, shared_data
 
 
 def test_the_scene_sets_the_learner_and_confidence_only_where_not_given():
-    """Elevation only: `seed` trusting σ_p < 2; imagery (with or without elevation):
+    """Elevation only: `seed` trusting σ_p < 5; imagery (with or without elevation):
     `experts` and the service's confidence (None: Hyperparameters' default); given
     values stand."""
 
@@ -358,8 +358,8 @@ def test_the_scene_sets_the_learner_and_confidence_only_where_not_given():
         apply_scene_defaults(args)
         return args.learner, args.confidence_sigma
 
-    assert defaults(dsm="s.tif", dtm="t.tif") == ("seed", 2.0)
-    assert defaults(dem="d.tif") == ("seed", 2.0)
+    assert defaults(dsm="s.tif", dtm="t.tif") == ("seed", 5.0)
+    assert defaults(dem="d.tif") == ("seed", 5.0)
     assert defaults(image="i.tif", dem="d.tif") == ("experts", None)
     assert defaults(image="i.tif") == ("experts", None)
     assert defaults(dsm="s.tif", learner="pooled", confidence_sigma=1.0) == ("pooled", 1.0)
