@@ -130,8 +130,8 @@ def summary(results: dict[int, dict[str, RunResult]], courses: list[Course]) -> 
     }
     out = {"courses": per_course, "median": medians, "total": totals}
     if "perception" in medians:
+        runs = [results[c.index] for c in courses]
         for m in moll_columns(modes):
-            runs = [results[c.index] for c in courses]
             medians[m]["courses_faster_than_perception"] = int(
                 sum(r[m].time_s < r["perception"].time_s for r in runs)
             )
@@ -182,12 +182,14 @@ def format_table(report: dict) -> str:
     modes = list(med)
     head = f"{'':<22}" + "".join(f"{m:>14}" for m in modes)
     lines = [head]
-    rows = [(med, "time_s", "time (s, median)", "{:14.1f}")]
-    rows += [(med, "distance_m", "distance (m, median)", "{:14.1f}")]
-    rows += [(med, "speed_mps", "speed (m/s, median)", "{:14.2f}")]
-    rows += [(med, "interventions", "interventions (total)", "{:14d}")]
-    rows += [(med, "finished", "finished", "{:14d}")]
-    rows += [(total, "time_s", "time (s, total)", "{:14.1f}")]
+    rows = (
+        (med, "time_s", "time (s, median)", "{:14.1f}"),
+        (med, "distance_m", "distance (m, median)", "{:14.1f}"),
+        (med, "speed_mps", "speed (m/s, median)", "{:14.2f}"),
+        (med, "interventions", "interventions (total)", "{:14d}"),
+        (med, "finished", "finished", "{:14d}"),
+        (total, "time_s", "time (s, total)", "{:14.1f}"),
+    )
     for stats, key, label, fmt in rows:
         lines.append(f"{label:<22}" + "".join(fmt.format(stats[m][key]) for m in modes))
     if {"perception", "oracle"} <= med.keys():
